@@ -1,0 +1,34 @@
+# `make run`: set up .venv from the project's own files and run a short benchmark
+# that ends in a leaderboard. `make test`: set up .venv and run the default tests.
+PYTHON ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+DB ?= results/suite.db
+OUT ?= results/leaderboard
+STAMP := $(VENV)/.installed
+
+.PHONY: setup run test test-all bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+# A short benchmark: SAC on nav2d, 2 seeds, 60 episodes (a few minutes on 2 cores).
+run: $(STAMP)
+	$(BIN)/suite run --task nav2d --algo sac --seeds 0-1 --episodes 60 --db $(DB)
+	$(BIN)/suite leaderboard --db $(DB) --out $(OUT)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m ''
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_envs.py
+
+clean:
+	rm -rf $(VENV) results

@@ -1,0 +1,114 @@
+"""Aggregation: finished runs in the store -> one row per (task, algorithm, variant, config).
+
+Reads only the store. Each run is scored with the task spec it was run
+under (kept in the store), so a later change to a task never rescores old
+runs silently. Seeds of the same configuration are summarised as
+mean +- sample std (ddof = 1; no std for a single seed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from suite.metrics import run_metrics
+from suite.store import ResultsStore, RunRow
+from suite.types import EpisodeRecord, TaskSpec
+
+# Metrics of every task, then those only of tasks with a success condition (SPEC 3).
+COMMON_METRICS = ("return", "cost", "cost_rate", "collisions")
+SUCCESS_METRICS = ("sr", "vr", "conv_eps")
+
+
+@dataclass(frozen=True)
+class GroupKey:
+    task: str
+    algorithm: str
+    variant: str
+    config_hash: str
+
+
+@dataclass
+class RunScore:
+    run: RunRow
+    episodes: list[EpisodeRecord]
+    metrics: dict[str, float]
+
+
+@dataclass
+class Summary:
+    """mean, std and n of one metric over seeds (NaN values excluded: Conv. Eps. 'never')."""
+
+    mean: float
+    std: float
+    count: int  # seeds with a finite value
+    total: int  # seeds
+
+
+@dataclass
+class LeaderboardRow:
+    key: GroupKey
+    task: TaskSpec
+    runs: list[RunScore] = field(default_factory=list)
+
+    @property
+    def seeds(self) -> list[int]:
+        return [score.run.key.seed for score in self.runs]
+
+    @property
+    def episodes_budget(self) -> int:
+        return self.runs[0].run.episodes_budget
+
+    def metric_names(self) -> tuple[str, ...]:
+        return (SUCCESS_METRICS if self.task.has_success else ()) + COMMON_METRICS
+
+    def summary(self, metric: str) -> Summary:
+        values = np.array([score.metrics[metric] for score in self.runs], dtype=float)
+        finite = values[np.isfinite(values)]
+        mean = float(finite.mean()) if finite.size else math.nan
+        std = float(finite.std(ddof=1)) if finite.size > 1 else math.nan
+        return Summary(mean, std, int(finite.size), int(values.size))
+
+
+def task_from_dict(values: dict) -> TaskSpec:
+    """Rebuild the TaskSpec stored with a run (JSON turned tuples into lists)."""
+    values = dict(values)
+    values["seeds"] = tuple(values.get("seeds", ()))
+    if values.get("metric_range") is not None:
+        values["metric_range"] = tuple(values["metric_range"])
+    return TaskSpec(**values)
+
+
+def collect(store: ResultsStore, tasks: list[str] | None = None) -> list[LeaderboardRow]:
+    """Every finished run, scored and grouped, in a stable order."""
+    rows: dict[GroupKey, LeaderboardRow] = {}
+    for run, episodes in store.iter_runs_with_episodes():
+        if tasks is not None and run.key.task not in tasks:
+            continue
+        key = GroupKey(run.key.task, run.key.algorithm, run.key.variant, run.key.config_hash)
+        task = task_from_dict(run.task_spec)
+        row = rows.setdefault(key, LeaderboardRow(key, task))
+        row.runs.append(RunScore(run, episodes, run_metrics(episodes, task)))
+    return [rows[key] for key in sorted(rows, key=_order)]
+
+
+def _order(key: GroupKey) -> tuple:
+    return (key.task, key.algorithm, key.variant != "default", key.variant, key.config_hash)
+
+
+def display_names(rows: list[LeaderboardRow]) -> dict[GroupKey, str]:
+    """'sac', 'ds-ahp-sac/no-ahp'; the config hash is added only where needed to tell rows apart."""
+    base = {
+        row.key: row.key.algorithm + ("" if row.key.variant == "default" else f"/{row.key.variant}")
+        for row in rows
+    }
+    names = {}
+    for row in rows:
+        clashes = [
+            other for other in rows
+            if other.key.task == row.key.task and base[other.key] == base[row.key]
+        ]
+        names[row.key] = base[row.key] + (f" [{row.key.config_hash[:6]}]" if len(clashes) > 1 else "")
+    return names

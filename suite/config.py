@@ -1,0 +1,80 @@
+"""Configs are frozen dataclasses with documented fields; an unknown key is an error."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import typing
+from typing import Any, Mapping, TypeVar
+
+from suite.errors import ConfigError
+
+C = TypeVar("C")
+
+
+def build_config(config_class: type[C], overrides: Mapping[str, Any] | None = None) -> C:
+    """Instantiate ``config_class`` with ``overrides``; unknown keys are refused.
+
+    Values given as strings (from the command line) are converted to the
+    field's type, so ``--set lr=1e-3`` works like ``lr=0.001``.
+    """
+    overrides = dict(overrides or {})
+    fields = {f.name: f for f in dataclasses.fields(config_class)}
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"unknown config key(s) {', '.join(unknown)} for {config_class.__name__}; "
+            f"valid keys: {', '.join(sorted(fields))}"
+        )
+    hints = typing.get_type_hints(config_class)
+    converted = {
+        key: _coerce(value, hints.get(key), key, config_class) for key, value in overrides.items()
+    }
+    try:
+        return config_class(**converted)
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"invalid {config_class.__name__}: {error}") from error
+
+
+def _coerce(value: Any, hint: Any, key: str, config_class: type) -> Any:
+    if not isinstance(value, str) or hint is None or hint is str:
+        return value
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value
+    origin = typing.get_origin(hint)
+    if hint is float and isinstance(parsed, (int, float)) and not isinstance(parsed, bool):
+        return float(parsed)
+    if hint is int and isinstance(parsed, int) and not isinstance(parsed, bool):
+        return parsed
+    if hint is bool and isinstance(parsed, bool):
+        return parsed
+    if origin is tuple and isinstance(parsed, list):
+        return tuple(parsed)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        return parsed
+    if isinstance(parsed, str) and hint not in (int, float, bool):
+        return parsed
+    raise ConfigError(
+        f"{config_class.__name__}.{key} expects {getattr(hint, '__name__', hint)}, got {value!r}"
+    )
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a config dataclass or a dict of them (tuples become lists)."""
+    values = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
+    return json.loads(json.dumps(values, default=_json_default))
+
+
+def config_hash(config: Any) -> str:
+    """A short stable hash of a config, part of a run's key in the store."""
+    text = json.dumps(config_to_dict(config), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {value!r}")

@@ -1,0 +1,81 @@
+"""The driver: resolves jobs, skips finished ones, runs the rest, writes the store.
+
+It is the only writer of the results store. Each finished job is written at
+once, so an interruption loses at most the jobs still in flight; their rows
+stay ``running`` and the next `suite run` restarts them cleanly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from suite.config import config_to_dict
+from suite.executors import Executor, JobFailed
+from suite.progress import RunProgress
+from suite.runner import Job, ResolvedJob, code_version, task_to_dict
+from suite.store import ResultsStore
+from suite.metrics import run_metrics
+
+
+@dataclass
+class RunSummary:
+    finished: list[Job] = field(default_factory=list)
+    skipped: list[Job] = field(default_factory=list)
+    failed: list[tuple[Job, str]] = field(default_factory=list)
+
+
+def run_jobs(
+    resolved: list[ResolvedJob], store: ResultsStore, executor: Executor, progress: RunProgress
+) -> RunSummary:
+    """Run what is not yet done. Resolve jobs first (:func:`suite.runner.resolve`), so
+    every bad id or key fails before the store is touched."""
+    summary = RunSummary()
+    pending: dict[Job, tuple[ResolvedJob, int]] = {}
+    version = code_version()
+    for item in resolved:
+        existing = store.find(item.key)
+        if existing is not None and existing.status == "done":
+            summary.skipped.append(item.job)
+            continue
+        run_id = store.start_run(
+            item.key,
+            episodes_budget=item.task.episodes,
+            config=config_to_dict(item.config),
+            task_spec=task_to_dict(item.task),
+            code_version=version,
+        )
+        pending[item.job] = (item, run_id)
+    if summary.skipped:
+        progress.message(
+            f"{len(summary.skipped)} run(s) already in {store.path} are done; not running them again"
+        )
+    for item, _ in pending.values():
+        progress.add(item.job, item.task.episodes)
+    for job, result in executor.run(list(pending), progress.episode):
+        item, run_id = pending[job]
+        if isinstance(result, BaseException):
+            message = str(result) or type(result).__name__
+            detail = result.worker_traceback if isinstance(result, JobFailed) else message
+            store.fail_run(run_id, detail)
+            summary.failed.append((job, message))
+            progress.message(f"[red]failed[/red] {job.label}: {message}")
+            continue
+        store.finish_run(
+            run_id,
+            result.episodes,
+            result.diagnostics,
+            wall_seconds=result.wall_seconds,
+            env_steps=result.env_steps,
+        )
+        summary.finished.append(job)
+        metrics = run_metrics(result.episodes, item.task)
+        shown = (
+            f"SR {metrics['sr']:.2f} VR {metrics['vr']:.3f}"
+            if "sr" in metrics
+            else f"return {metrics['return']:.1f} cost rate {metrics['cost_rate']:.3f}"
+        )
+        progress.message(
+            f"[green]done[/green] {job.label}: {shown} "
+            f"({result.env_steps:,} steps in {result.wall_seconds:.0f} s)"
+        )
+    return summary

@@ -1,0 +1,67 @@
+"""The live progress display of `suite run`: one bar per job, recent SR/VR, steps/s."""
+
+from __future__ import annotations
+
+from collections import deque
+
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from suite.runner import Job
+from suite.types import EpisodeRecord
+
+RECENT_EPISODES = 20  # the window of the "recent" SR and VR shown while training
+
+
+class RunProgress:
+    """Context manager; feed it episode events from any executor."""
+
+    def __init__(self, console: Console | None = None) -> None:
+        self.console = console or Console(stderr=True)
+        self._progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("eps"),
+            TextColumn("SR {task.fields[sr]:.2f}  VR {task.fields[vr]:.3f}"),
+            TextColumn("{task.fields[rate]:>7,.0f} steps/s"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=self.console,
+            refresh_per_second=4,
+        )
+        self._ids: dict[Job, TaskID] = {}
+        self._recent: dict[Job, deque[tuple[bool, float]]] = {}
+
+    def __enter__(self) -> "RunProgress":
+        self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._progress.__exit__(*exc)
+
+    def add(self, job: Job, episodes: int) -> None:
+        self._ids[job] = self._progress.add_task(job.label, total=episodes, sr=0.0, vr=0.0, rate=0.0)
+        self._recent[job] = deque(maxlen=RECENT_EPISODES)
+
+    def episode(self, job: Job, record: EpisodeRecord, rate: float) -> None:
+        recent = self._recent[job]
+        recent.append((record.success, record.violation_steps / max(record.length, 1)))
+        self._progress.update(
+            self._ids[job],
+            completed=record.episode + 1,
+            sr=sum(success for success, _ in recent) / len(recent),
+            vr=sum(violation for _, violation in recent) / len(recent),
+            rate=rate,
+        )
+
+    def message(self, text: str) -> None:
+        self._progress.console.print(text)

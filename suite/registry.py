@@ -1,0 +1,116 @@
+"""String-id registries for tasks and algorithms.
+
+Entries hold string entry points ("module:attr") so that `suite list` does
+not import torch, and ids are checked for duplicates at registration. The
+packages `tasks` and `algos` register their entries on import; lookups
+import them on first use.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from dataclasses import dataclass, field
+from typing import Any, Generic, Iterator, Mapping, TypeVar
+
+from suite.errors import SuiteError, UnknownIdError
+from suite.types import TaskSpec
+
+E = TypeVar("E")
+
+DEFAULT_VARIANT = "default"
+
+
+def load_entry_point(entry_point: str) -> Any:
+    module_name, _, attribute = entry_point.partition(":")
+    return getattr(importlib.import_module(module_name), attribute)
+
+
+@dataclass(frozen=True)
+class AlgorithmEntry:
+    """An algorithm: its class (by entry point) and its named variants.
+
+    A variant is a named set of config overrides of the same algorithm; the
+    variant ``default`` (no overrides) always exists.
+    """
+
+    id: str
+    entry_point: str
+    description: str
+    variants: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def load(self) -> type:
+        return load_entry_point(self.entry_point)
+
+    def variant_overrides(self, variant: str) -> Mapping[str, Any]:
+        if variant == DEFAULT_VARIANT:
+            return {}
+        if variant not in self.variants:
+            raise UnknownIdError(
+                f"unknown variant {variant!r} of algorithm {self.id!r}"
+                f"{_suggestion(variant, self.variant_names())}; "
+                f"variants: {', '.join(self.variant_names())}"
+            )
+        return self.variants[variant]
+
+    def variant_names(self) -> list[str]:
+        return [DEFAULT_VARIANT, *sorted(self.variants)]
+
+
+class Registry(Generic[E]):
+    def __init__(self, kind: str, package: str) -> None:
+        self.kind = kind
+        self._package = package  # imported on first lookup, which registers its entries
+        self._entries: dict[str, E] = {}
+
+    def register(self, entry_id: str, entry: E) -> None:
+        if entry_id in self._entries:
+            raise SuiteError(f"{self.kind} id {entry_id!r} is already registered")
+        self._entries[entry_id] = entry
+
+    def get(self, entry_id: str) -> E:
+        self._load_package()
+        if entry_id not in self._entries:
+            raise UnknownIdError(
+                f"unknown {self.kind} {entry_id!r}{_suggestion(entry_id, list(self._entries))}; "
+                f"run `suite list` to see the {self.kind}s"
+            )
+        return self._entries[entry_id]
+
+    def ids(self) -> list[str]:
+        self._load_package()
+        return sorted(self._entries)
+
+    def __iter__(self) -> Iterator[E]:
+        return iter(self._entries[entry_id] for entry_id in self.ids())
+
+    def _load_package(self) -> None:
+        importlib.import_module(self._package)
+
+
+def _suggestion(name: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(name, known, n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+TASKS: Registry[TaskSpec] = Registry("task", "tasks")
+ALGORITHMS: Registry[AlgorithmEntry] = Registry("algorithm", "algos")
+
+
+def register_task(task: TaskSpec) -> None:
+    TASKS.register(task.id, task)
+
+
+def register_algorithm(
+    algorithm_id: str,
+    entry_point: str,
+    *,
+    description: str,
+    variants: Mapping[str, Mapping[str, Any]] | None = None,
+) -> None:
+    variants = dict(variants or {})
+    if DEFAULT_VARIANT in variants:
+        raise SuiteError(f"variant name {DEFAULT_VARIANT!r} is reserved (it means no overrides)")
+    ALGORITHMS.register(
+        algorithm_id, AlgorithmEntry(algorithm_id, entry_point, description, variants)
+    )

@@ -1,0 +1,146 @@
+"""The one loop that steps environments: env <-> algorithm for a budget of episodes.
+
+Everything that trains goes through :func:`train`, the runner's jobs and the
+tests' probe environments alike, so there is one definition of an episode, a
+transition and a record.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from suite.errors import InvalidActionError
+from suite.types import Algorithm, EpisodeRecord, Transition
+
+# Called after every episode with (record, diagnostics of that episode, env steps per second).
+EpisodeCallback = Callable[[EpisodeRecord, dict[str, float], float], None]
+
+
+@dataclass
+class TrainResult:
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    # Per episode: the mean of each diagnostic the algorithm's update() returned in it.
+    diagnostics: list[dict[str, float]] = field(default_factory=list)
+    total_steps: int = 0
+    wall_seconds: float = 0.0
+
+
+def train(
+    env: gym.Env,
+    algorithm: Algorithm,
+    *,
+    episodes: int,
+    seed: int,
+    max_episode_steps: int | None = None,
+    on_episode: EpisodeCallback | None = None,
+) -> TrainResult:
+    """Train ``algorithm`` on ``env`` for ``episodes`` episodes.
+
+    The env is seeded once, at the first reset; later resets draw their layouts
+    from its own generator. ``max_episode_steps`` truncates episodes for envs
+    that do not (the suite's own envs truncate themselves).
+    """
+    result = TrainResult()
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    for episode in range(episodes):
+        record, diagnostics, obs = _run_episode(
+            env, algorithm, obs, episode, result.total_steps, max_episode_steps
+        )
+        result.total_steps = record.total_steps
+        result.episodes.append(record)
+        result.diagnostics.append(diagnostics)
+        if on_episode is not None:
+            elapsed = time.perf_counter() - start
+            on_episode(record, diagnostics, result.total_steps / max(elapsed, 1e-9))
+        if episode + 1 < episodes:
+            obs, _ = env.reset()
+    result.wall_seconds = time.perf_counter() - start
+    return result
+
+
+def _run_episode(
+    env: gym.Env,
+    algorithm: Algorithm,
+    obs: np.ndarray,
+    episode: int,
+    steps_before: int,
+    max_episode_steps: int | None,
+) -> tuple[EpisodeRecord, dict[str, float], np.ndarray]:
+    episode_return = episode_cost = 0.0
+    length = violation_steps = collisions = 0
+    success = False
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    while True:
+        action = np.asarray(algorithm.act(obs), dtype=np.float32)
+        _check_action(action, env.action_space, type(algorithm).__name__, steps_before + length)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        if "cost" not in info:
+            # A missing cost silently read as 0 is a classic safe-RL bug: refuse it.
+            raise InvalidActionError(
+                f"env {env.spec.id if env.spec else env!r} returned no info['cost']; "
+                "wrap it with an adapter that reports the safety cost"
+            )
+        cost = float(info["cost"])
+        length += 1
+        if max_episode_steps is not None and length >= max_episode_steps and not terminated:
+            truncated = True
+        episode_return += float(reward)
+        episode_cost += cost
+        violation_steps += cost > 0.0
+        collisions += bool(info.get("collision", False))
+        success = success or bool(info.get("goal_reached", False))
+
+        finished: list[EpisodeRecord] = []
+        if terminated or truncated:
+            finished.append(
+                EpisodeRecord(
+                    episode=episode,
+                    episode_return=episode_return,
+                    episode_cost=episode_cost,
+                    length=length,
+                    violation_steps=violation_steps,
+                    success=success,
+                    collisions=collisions,
+                    total_steps=steps_before + length,
+                )
+            )
+        algorithm.observe(
+            Transition(
+                obs=obs,
+                action=action,
+                reward=float(reward),
+                cost=cost,
+                next_obs=next_obs,
+                terminated=bool(terminated),
+                truncated=bool(truncated),
+            ),
+            finished,
+        )
+        for key, value in algorithm.update().items():
+            sums[key] = sums.get(key, 0.0) + float(value)
+            counts[key] = counts.get(key, 0) + 1
+        obs = next_obs
+        if finished:
+            diagnostics = {key: sums[key] / counts[key] for key in sums}
+            return finished[0], diagnostics, obs
+
+
+def _check_action(action: np.ndarray, space: gym.Space, who: str, step: int) -> None:
+    shape = getattr(space, "shape", None)
+    if shape is not None and action.shape != shape:
+        raise InvalidActionError(
+            f"{who} returned an action of shape {action.shape} at step {step}; "
+            f"the env expects shape {shape}"
+        )
+    if not np.all(np.isfinite(action)):
+        raise InvalidActionError(
+            f"{who} returned a non-finite action {action.tolist()} at step {step}; "
+            "its networks have probably diverged: check its losses, or lower the learning rate"
+        )

@@ -1,0 +1,138 @@
+"""Jobs: (task, algorithm, variant, seed) -> records. Pure, so any executor can run them.
+
+A :class:`Job` names what to run; :func:`resolve` turns it into the task spec
+and config (raising a one-line error for anything unknown); :func:`execute`
+builds the env and the algorithm, trains through :func:`suite.rollout.train`
+and returns a :class:`JobResult`. Workers never touch the results store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+from suite.config import build_config, config_hash, config_to_dict
+from suite.errors import ConfigError
+from suite.registry import ALGORITHMS, DEFAULT_VARIANT, TASKS
+from suite.rollout import EpisodeCallback, train
+from suite.seeding import run_seeds
+from suite.store import RunKey
+from suite.types import EpisodeRecord, TaskSpec
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    algorithm: str
+    seed: int
+    variant: str = DEFAULT_VARIANT
+    episodes: int | None = None  # overrides the task's budget
+    overrides: tuple[tuple[str, Any], ...] = ()  # config overrides on top of the variant's
+
+    @property
+    def label(self) -> str:
+        variant = "" if self.variant == DEFAULT_VARIANT else f"/{self.variant}"
+        return f"{self.task} {self.algorithm}{variant} seed {self.seed}"
+
+
+@dataclass(frozen=True)
+class ResolvedJob:
+    job: Job
+    task: TaskSpec
+    algorithm_class: type
+    config: Any
+    key: RunKey
+
+
+@dataclass
+class JobResult:
+    job: Job
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    diagnostics: list[dict[str, float]] = field(default_factory=list)
+    wall_seconds: float = 0.0
+    env_steps: int = 0
+
+
+def resolve(job: Job) -> ResolvedJob:
+    """Look up everything a job names; unknown ids and keys raise one-line errors."""
+    task = TASKS.get(job.task)
+    if job.episodes is not None:
+        if job.episodes < 1:
+            raise ConfigError(f"--episodes must be at least 1, got {job.episodes}")
+        task = dataclasses.replace(task, episodes=job.episodes)
+    entry = ALGORITHMS.get(job.algorithm)
+    overrides = {**entry.variant_overrides(job.variant), **dict(job.overrides)}
+    algorithm_class = entry.load()
+    config = build_config(algorithm_class.Config, overrides)
+    fingerprint = config_hash({"config": config_to_dict(config), "task": task_to_dict(task)})
+    key = RunKey(job.task, job.algorithm, job.variant, fingerprint, job.seed)
+    return ResolvedJob(job, task, algorithm_class, config, key)
+
+
+def task_to_dict(task: TaskSpec) -> dict[str, Any]:
+    return config_to_dict(task)
+
+
+def make_env(task: TaskSpec) -> gym.Env:
+    import envs  # noqa: F401  (registers the suite's env ids)
+
+    return gym.make(task.env_id, **dict(task.env_kwargs))
+
+
+def execute(job: Job, on_episode: EpisodeCallback | None = None) -> JobResult:
+    """Run one job to completion in this process and return its records."""
+    import torch
+
+    # One thread per job: jobs run in parallel across cores, and CPU runs with
+    # the same seed are bit-identical.
+    torch.set_num_threads(1)
+    resolved = resolve(job)
+    seeds = run_seeds(job.seed)
+    env = make_env(resolved.task)
+    try:
+        algorithm = resolved.algorithm_class(
+            observation_space=env.observation_space,
+            action_space=env.action_space,
+            task=resolved.task,
+            config=resolved.config,
+            rng=seeds.algorithm,
+        )
+        result = train(
+            env,
+            algorithm,
+            episodes=resolved.task.episodes,
+            seed=seeds.env,
+            max_episode_steps=resolved.task.max_episode_steps,
+            on_episode=on_episode,
+        )
+    finally:
+        env.close()
+    return JobResult(job, result.episodes, result.diagnostics, result.wall_seconds, result.total_steps)
+
+
+def code_version() -> str:
+    """The git commit of the suite (with +dirty), or the package version outside git."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+            capture_output=True, text=True, check=True, timeout=5,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, check=True, timeout=5,
+        ).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return version("safe-rl-suite")
+        except PackageNotFoundError:
+            return "unknown"
+

@@ -1,0 +1,302 @@
+"""The results store: one SQLite file (WAL mode), written only by the driver.
+
+Tables:
+- ``runs``: one row per job, keyed by (task, algorithm, variant, config_hash,
+  seed); ``config_hash`` covers the algorithm config and the task spec (its
+  budget included), so a changed setting is a new run, never a silent reuse.
+- ``episodes``: one row per training episode of a finished run.
+- ``diagnostics``: per run and episode, the mean of each value the
+  algorithm's ``update()`` reported in that episode (losses, multipliers...).
+- ``evals``: deterministic-policy evaluations (written by later features).
+
+A run's episodes are written in the same transaction that marks it ``done``,
+so an interrupted job leaves a ``running`` row and no episodes: the next
+``suite run`` restarts it cleanly, and a finished job is never run twice.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+from suite.errors import SuiteError
+from suite.types import EpisodeRecord
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    run_id INTEGER PRIMARY KEY,
+    task TEXT NOT NULL,
+    algorithm TEXT NOT NULL,
+    variant TEXT NOT NULL,
+    config_hash TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    episodes_budget INTEGER NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('running', 'done', 'failed')),
+    config TEXT NOT NULL,
+    task_spec TEXT NOT NULL,
+    code_version TEXT NOT NULL,
+    started_at REAL,
+    finished_at REAL,
+    wall_seconds REAL,
+    env_steps INTEGER,
+    error TEXT,
+    UNIQUE (task, algorithm, variant, config_hash, seed)
+);
+CREATE TABLE IF NOT EXISTS episodes (
+    run_id INTEGER NOT NULL REFERENCES runs(run_id) ON DELETE CASCADE,
+    episode INTEGER NOT NULL,
+    episode_return REAL NOT NULL,
+    episode_cost REAL NOT NULL,
+    length INTEGER NOT NULL,
+    violation_steps INTEGER NOT NULL,
+    success INTEGER NOT NULL,
+    collisions INTEGER NOT NULL,
+    total_steps INTEGER NOT NULL,
+    PRIMARY KEY (run_id, episode)
+);
+CREATE TABLE IF NOT EXISTS diagnostics (
+    run_id INTEGER NOT NULL REFERENCES runs(run_id) ON DELETE CASCADE,
+    episode INTEGER NOT NULL,
+    name TEXT NOT NULL,
+    value REAL NOT NULL,
+    PRIMARY KEY (run_id, episode, name)
+);
+CREATE TABLE IF NOT EXISTS evals (
+    run_id INTEGER NOT NULL REFERENCES runs(run_id) ON DELETE CASCADE,
+    episode INTEGER NOT NULL,
+    layout INTEGER NOT NULL,
+    episode_return REAL NOT NULL,
+    episode_cost REAL NOT NULL,
+    length INTEGER NOT NULL,
+    violation_steps INTEGER NOT NULL,
+    success INTEGER NOT NULL,
+    collisions INTEGER NOT NULL,
+    PRIMARY KEY (run_id, episode, layout)
+);
+"""
+
+EPISODE_COLUMNS = (
+    "episode",
+    "episode_return",
+    "episode_cost",
+    "length",
+    "violation_steps",
+    "success",
+    "collisions",
+    "total_steps",
+)
+
+
+@dataclass(frozen=True)
+class RunKey:
+    task: str
+    algorithm: str
+    variant: str
+    config_hash: str
+    seed: int
+
+
+@dataclass(frozen=True)
+class RunRow:
+    run_id: int
+    key: RunKey
+    episodes_budget: int
+    status: str
+    config: dict[str, Any]
+    task_spec: dict[str, Any]
+    code_version: str
+    wall_seconds: float | None
+    env_steps: int | None
+
+
+class ResultsStore:
+    """The SQLite results database. Open it with :meth:`open`."""
+
+    def __init__(self, connection: sqlite3.Connection, path: Path) -> None:
+        self._connection = connection
+        self.path = path
+
+    @classmethod
+    def open(cls, path: str | Path) -> "ResultsStore":
+        path = Path(path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            connection = sqlite3.connect(path, timeout=30.0)
+            connection.row_factory = sqlite3.Row
+            connection.execute("PRAGMA journal_mode=WAL")
+            connection.execute("PRAGMA foreign_keys=ON")
+            connection.executescript(SCHEMA)
+            connection.commit()
+        except (sqlite3.Error, OSError) as error:
+            raise SuiteError(
+                f"cannot open the results database {str(path)!r} for writing ({error}); "
+                "pass --db with a path in a writable directory"
+            ) from error
+        return cls(connection, path)
+
+    def close(self) -> None:
+        self._connection.close()
+
+    def __enter__(self) -> "ResultsStore":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- writing (driver only) ---
+
+    def find(self, key: RunKey) -> RunRow | None:
+        row = self._connection.execute(
+            "SELECT * FROM runs WHERE task=? AND algorithm=? AND variant=? "
+            "AND config_hash=? AND seed=?",
+            (key.task, key.algorithm, key.variant, key.config_hash, key.seed),
+        ).fetchone()
+        return None if row is None else self._run_row(row)
+
+    def start_run(
+        self,
+        key: RunKey,
+        *,
+        episodes_budget: int,
+        config: dict[str, Any],
+        task_spec: dict[str, Any],
+        code_version: str,
+    ) -> int:
+        """Mark ``key`` running, clearing whatever an interrupted attempt left."""
+        with self._connection:
+            existing = self.find(key)
+            if existing is not None:
+                if existing.status == "done":
+                    raise SuiteError(f"run {key} is already done; it is never run twice")
+                self._connection.execute("DELETE FROM runs WHERE run_id=?", (existing.run_id,))
+            cursor = self._connection.execute(
+                "INSERT INTO runs (task, algorithm, variant, config_hash, seed, episodes_budget,"
+                " status, config, task_spec, code_version, started_at)"
+                " VALUES (?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?)",
+                (
+                    key.task,
+                    key.algorithm,
+                    key.variant,
+                    key.config_hash,
+                    key.seed,
+                    episodes_budget,
+                    json.dumps(config, sort_keys=True),
+                    json.dumps(task_spec, sort_keys=True),
+                    code_version,
+                    time.time(),
+                ),
+            )
+            return int(cursor.lastrowid)
+
+    def finish_run(
+        self,
+        run_id: int,
+        episodes: Iterable[EpisodeRecord],
+        diagnostics: Iterable[dict[str, float]],
+        *,
+        wall_seconds: float,
+        env_steps: int,
+    ) -> None:
+        """Write a run's records and mark it done, all in one transaction."""
+        with self._connection:
+            self._connection.executemany(
+                f"INSERT INTO episodes (run_id, {', '.join(EPISODE_COLUMNS)})"
+                f" VALUES (?{', ?' * len(EPISODE_COLUMNS)})",
+                [
+                    (run_id, *(_column_value(record, name) for name in EPISODE_COLUMNS))
+                    for record in episodes
+                ],
+            )
+            self._connection.executemany(
+                "INSERT INTO diagnostics (run_id, episode, name, value) VALUES (?, ?, ?, ?)",
+                [
+                    (run_id, episode, name, float(value))
+                    for episode, values in enumerate(diagnostics)
+                    for name, value in values.items()
+                ],
+            )
+            self._connection.execute(
+                "UPDATE runs SET status='done', finished_at=?, wall_seconds=?, env_steps=?"
+                " WHERE run_id=?",
+                (time.time(), wall_seconds, env_steps, run_id),
+            )
+
+    def fail_run(self, run_id: int, error: str) -> None:
+        with self._connection:
+            self._connection.execute(
+                "UPDATE runs SET status='failed', finished_at=?, error=? WHERE run_id=?",
+                (time.time(), error, run_id),
+            )
+
+    # --- reading (the leaderboard) ---
+
+    def runs(self, *, status: str | None = "done") -> list[RunRow]:
+        query = "SELECT * FROM runs"
+        params: tuple[Any, ...] = ()
+        if status is not None:
+            query += " WHERE status=?"
+            params = (status,)
+        query += " ORDER BY task, algorithm, variant, config_hash, seed"
+        return [self._run_row(row) for row in self._connection.execute(query, params)]
+
+    def episodes(self, run_id: int) -> list[EpisodeRecord]:
+        rows = self._connection.execute(
+            f"SELECT {', '.join(EPISODE_COLUMNS)} FROM episodes WHERE run_id=? ORDER BY episode",
+            (run_id,),
+        )
+        return [
+            EpisodeRecord(
+                episode=row[0],
+                episode_return=row[1],
+                episode_cost=row[2],
+                length=row[3],
+                violation_steps=row[4],
+                success=bool(row[5]),
+                collisions=row[6],
+                total_steps=row[7],
+            )
+            for row in rows
+        ]
+
+    def diagnostics(self, run_id: int) -> dict[str, list[tuple[int, float]]]:
+        """name -> [(episode, value), ...] in episode order."""
+        series: dict[str, list[tuple[int, float]]] = {}
+        for episode, name, value in self._connection.execute(
+            "SELECT episode, name, value FROM diagnostics WHERE run_id=? ORDER BY episode",
+            (run_id,),
+        ):
+            series.setdefault(name, []).append((episode, value))
+        return series
+
+    def iter_runs_with_episodes(self) -> Iterator[tuple[RunRow, list[EpisodeRecord]]]:
+        for run in self.runs():
+            yield run, self.episodes(run.run_id)
+
+    @staticmethod
+    def _run_row(values: sqlite3.Row) -> RunRow:
+        return RunRow(
+            run_id=values["run_id"],
+            key=RunKey(
+                values["task"],
+                values["algorithm"],
+                values["variant"],
+                values["config_hash"],
+                values["seed"],
+            ),
+            episodes_budget=values["episodes_budget"],
+            status=values["status"],
+            config=json.loads(values["config"]),
+            task_spec=json.loads(values["task_spec"]),
+            code_version=values["code_version"],
+            wall_seconds=values["wall_seconds"],
+            env_steps=values["env_steps"],
+        )
+
+
+def _column_value(record: EpisodeRecord, name: str) -> Any:
+    value = getattr(record, name)
+    return int(value) if isinstance(value, bool) else value

@@ -1,0 +1,95 @@
+"""The small set of types every part of the suite agrees on.
+
+The flow is: task spec -> runner -> (env <-> algorithm) -> per-episode records
+-> results store -> leaderboard. These are the objects passed along it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One environment step, as the runner hands it to an algorithm.
+
+    Cost is explicit and never folded into the reward. ``terminated`` and
+    ``truncated`` are kept apart: algorithms bootstrap through truncation (for
+    the reward and the cost critics alike) but not through termination.
+    ``next_obs`` is the observation the step returned, also on the last step
+    of an episode (the runner resets after handing it over).
+    """
+
+    obs: np.ndarray  # (obs_dim,) float32
+    action: np.ndarray  # (act_dim,) float32, the action the env was given
+    reward: float
+    cost: float
+    next_obs: np.ndarray  # (obs_dim,) float32
+    terminated: bool
+    truncated: bool
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """What the runner records about one training episode."""
+
+    episode: int  # 0-based index within the run
+    episode_return: float
+    episode_cost: float
+    length: int  # steps
+    violation_steps: int  # steps with cost > 0
+    success: bool  # the goal was reached (False where a task has no success)
+    collisions: int
+    total_steps: int  # env steps of the run at the end of this episode
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A benchmark task: which env, its budget, and how it is scored (SPEC 3)."""
+
+    id: str
+    env_id: str
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    episodes: int = 500  # training budget, in episodes
+    max_episode_steps: int = 300
+    cost_limit: float = 0.30  # per-step average cost (SPEC 4.3)
+    metric_window: int = 100  # SR, VR etc. over the last N episodes
+    metric_range: tuple[int, int] | None = None  # 1-based inclusive episodes; overrides the window
+    convergence_window: int = 20  # sliding window for Conv. Eps.
+    convergence_threshold: float = 0.90
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    has_success: bool = True  # False: no SR / VR / Conv. Eps. on the leaderboard
+    description: str = ""
+
+    @property
+    def episode_cost_limit(self) -> float:
+        """The per-step limit expressed per episode (used by on-policy methods)."""
+        return self.cost_limit * self.max_episode_steps
+
+
+@runtime_checkable
+class Algorithm(Protocol):
+    """What the runner drives. Built as
+
+        cls(observation_space=..., action_space=..., task=..., config=..., rng=...)
+
+    with ``config`` an instance of ``cls.Config`` (a frozen dataclass) and
+    ``rng`` a ``numpy.random.Generator`` from the run's seed sequence; the
+    algorithm seeds its own torch generators from it. ``task.episodes`` is
+    the run's budget, so progress p = episodes done / task.episodes is
+    available to schedules (count the records passed to ``observe``).
+    """
+
+    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray: ...
+
+    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None: ...
+
+    def update(self) -> dict[str, float]: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+

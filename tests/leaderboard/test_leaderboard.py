@@ -1,0 +1,47 @@
+"""The leaderboard from a store with hand-made runs: numbers, files and labels."""
+
+import csv
+import io
+
+import pytest
+
+from leaderboard.build import build_leaderboard
+from suite.config import config_to_dict
+from suite.errors import SuiteError
+from suite.store import ResultsStore, RunKey
+from suite.types import EpisodeRecord, TaskSpec
+
+TASK = TaskSpec(id="nav2d", env_id="SafeNav2D-v0", episodes=4, metric_window=4,
+                convergence_window=2, description="test task.")
+
+
+def add_run(store, seed, successes, violations, algorithm="sac"):
+    key = RunKey("nav2d", algorithm, "default", "hash01", seed)
+    run_id = store.start_run(key, episodes_budget=4, config={}, task_spec=config_to_dict(TASK),
+                             code_version="test")
+    episodes = [EpisodeRecord(i, 1.0, float(v), 10, v, s, 0, 10 * (i + 1))
+                for i, (s, v) in enumerate(zip(successes, violations))]
+    store.finish_run(run_id, episodes, [{} for _ in episodes], wall_seconds=1.0, env_steps=40)
+
+
+def test_mean_and_std_over_seeds(tmp_path):
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        add_run(store, 0, [True, True, True, True], [0, 0, 0, 0])  # SR 1.0, VR 0, conv at 2
+        add_run(store, 1, [False, False, True, True], [5, 5, 5, 5])  # SR 0.5, VR 0.5, conv at 4
+        add_run(store, 0, [False] * 4, [1] * 4, algorithm="random")
+        files = build_leaderboard(store, tmp_path / "out")
+    rows = {row["name"]: row for row in csv.DictReader(io.StringIO(files.csv.read_text()))}
+    sac = rows["sac"]
+    assert float(sac["sr_mean"]) == pytest.approx(0.75)
+    assert float(sac["sr_std"]) == pytest.approx(0.35355339, rel=1e-6)  # sample std of 1.0 and 0.5
+    assert float(sac["vr_mean"]) == pytest.approx(0.25)
+    assert float(sac["conv_eps_mean"]) == pytest.approx(3.0) and sac["conv_eps_n"] == "2"
+    assert rows["random"]["conv_eps_n"] == "0" and rows["random"]["sr_std"] == ""
+    assert "| sac | 2 | 4 | 0.75 ± 0.35 | 0.250 ± 0.354 | 3 ± 1 (2/2) |" in files.text
+    assert "never (0/1)" in files.text
+    assert files.plots and all(path.stat().st_size > 10_000 for path in files.plots)
+
+
+def test_empty_store_says_what_to_do(tmp_path):
+    with ResultsStore.open(tmp_path / "r.db") as store, pytest.raises(SuiteError, match="no finished runs"):
+        build_leaderboard(store, tmp_path / "out")
