@@ -13,13 +13,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from suite.metrics import run_metrics
+from suite.metrics import evaluation_metrics, run_metrics
 from suite.store import ResultsStore, RunRow
 from suite.types import EpisodeRecord, TaskSpec
 
 # Metrics of every task, then those only of tasks with a success condition (SPEC 3).
 COMMON_METRICS = ("return", "cost", "cost_rate", "collisions")
 SUCCESS_METRICS = ("sr", "vr", "conv_eps")
+# The final deterministic policy on held-out layouts (shown when the runs have them).
+EVAL_METRICS = ("eval_return", "eval_cost_rate")
+SUCCESS_EVAL_METRICS = ("eval_sr", "eval_vr")
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,10 @@ class LeaderboardRow:
         return self.runs[0].run.episodes_budget
 
     def metric_names(self) -> tuple[str, ...]:
-        return (SUCCESS_METRICS if self.task.has_success else ()) + COMMON_METRICS
+        names = (SUCCESS_METRICS if self.task.has_success else ()) + COMMON_METRICS
+        if all("eval_return" in score.metrics for score in self.runs):
+            names += (SUCCESS_EVAL_METRICS if self.task.has_success else ()) + EVAL_METRICS
+        return names
 
     def summary(self, metric: str) -> Summary:
         values = np.array([score.metrics[metric] for score in self.runs], dtype=float)
@@ -84,13 +90,15 @@ def task_from_dict(values: dict) -> TaskSpec:
 def collect(store: ResultsStore, tasks: list[str] | None = None) -> list[LeaderboardRow]:
     """Every finished run, scored and grouped, in a stable order."""
     rows: dict[GroupKey, LeaderboardRow] = {}
-    for run, episodes in store.iter_runs_with_episodes():
+    for run in store.runs():
         if tasks is not None and run.key.task not in tasks:
             continue
         key = GroupKey(run.key.task, run.key.algorithm, run.key.variant, run.key.config_hash)
         task = task_from_dict(run.task_spec)
+        episodes = store.episodes(run.run_id)
+        metrics = run_metrics(episodes, task) | evaluation_metrics(store.evals(run.run_id), task)
         row = rows.setdefault(key, LeaderboardRow(key, task))
-        row.runs.append(RunScore(run, episodes, run_metrics(episodes, task)))
+        row.runs.append(RunScore(run, episodes, metrics))
     return [rows[key] for key in sorted(rows, key=_order)]
 
 

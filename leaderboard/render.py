@@ -20,8 +20,15 @@ METRIC_TITLES = {
     "cost": "Cost/ep",
     "cost_rate": "Cost rate",
     "collisions": "Collisions/ep",
+    "eval_sr": "Eval SR",
+    "eval_vr": "Eval VR",
+    "eval_return": "Eval return",
+    "eval_cost_rate": "Eval cost rate",
 }
-METRIC_DIGITS = {"sr": 2, "vr": 3, "conv_eps": 0, "return": 1, "cost": 1, "cost_rate": 3, "collisions": 2}
+METRIC_DIGITS = {
+    "sr": 2, "vr": 3, "conv_eps": 0, "return": 1, "cost": 1, "cost_rate": 3, "collisions": 2,
+    "eval_sr": 2, "eval_vr": 3, "eval_return": 1, "eval_cost_rate": 3,
+}
 CURVE_WINDOW = 20  # episodes of trailing mean in the learning curves
 
 
@@ -61,6 +68,12 @@ def markdown_tables(rows: list[LeaderboardRow]) -> str:
             if task.has_success
             else f"{task.description} Metrics over the {window} of training, mean ± std over seeds.",
             "",
+            *(
+                [f"Eval columns: the final deterministic policy on {task.eval_episodes} held-out "
+                 "layouts per seed.", ""]
+                if "eval_return" in metrics
+                else []
+            ),
             "| Algorithm | Seeds | Episodes | " + " | ".join(METRIC_TITLES[m] for m in metrics) + " |",
             "|---|---|---|" + "---|" * len(metrics),
         ]
@@ -75,7 +88,7 @@ def markdown_tables(rows: list[LeaderboardRow]) -> str:
     return "\n\n".join(sections) + "\n"
 
 
-CSV_METRICS = ("sr", "vr", "conv_eps", "return", "cost", "cost_rate", "collisions")
+CSV_METRICS = tuple(METRIC_TITLES)
 
 
 def csv_table(rows: list[LeaderboardRow]) -> str:

@@ -66,6 +66,7 @@ def run_jobs(
             result.diagnostics,
             wall_seconds=result.wall_seconds,
             env_steps=result.env_steps,
+            evals=result.evals,
         )
         summary.finished.append(job)
         metrics = run_metrics(result.episodes, item.task)

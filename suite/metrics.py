@@ -95,6 +95,21 @@ def run_metrics(records: Sequence[EpisodeRecord], task: TaskSpec) -> dict[str, f
     return metrics
 
 
+def evaluation_metrics(records: Sequence[EpisodeRecord], task: TaskSpec) -> dict[str, float]:
+    """Means over the held-out evaluation episodes of the deterministic policy."""
+    if not records:
+        return {}
+    arrays = EpisodeArrays.from_records(records)
+    metrics = {
+        "eval_return": _mean(arrays.episode_return),
+        "eval_cost_rate": _mean(arrays.cost_rate),
+    }
+    if task.has_success:
+        metrics["eval_sr"] = _mean(arrays.success.astype(float))
+        metrics["eval_vr"] = _mean(arrays.violation_fraction)
+    return metrics
+
+
 def rolling_mean(values: np.ndarray, window: int) -> np.ndarray:
     """Trailing mean over up to ``window`` values (shorter at the start), same length."""
     values = np.asarray(values, dtype=float)

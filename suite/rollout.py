@@ -50,7 +50,7 @@ def train(
     obs, _ = env.reset(seed=seed)
     for episode in range(episodes):
         record, diagnostics, obs = _run_episode(
-            env, algorithm, obs, episode, result.total_steps, max_episode_steps
+            env, algorithm, obs, episode, result.total_steps, max_episode_steps, learn=True
         )
         result.total_steps = record.total_steps
         result.episodes.append(record)
@@ -64,6 +64,31 @@ def train(
     return result
 
 
+def evaluate(
+    env: gym.Env,
+    algorithm: Algorithm,
+    *,
+    episodes: int,
+    seed: int,
+    max_episode_steps: int | None = None,
+) -> list[EpisodeRecord]:
+    """Run the deterministic (mean-action) policy for ``episodes`` episodes without
+    learning. With a fresh env and a fixed ``seed``, these are the same held-out
+    layouts for every algorithm and checkpoint."""
+    records = []
+    obs, _ = env.reset(seed=seed)
+    steps = 0
+    for episode in range(episodes):
+        record, _, obs = _run_episode(
+            env, algorithm, obs, episode, steps, max_episode_steps, learn=False
+        )
+        steps = record.total_steps
+        records.append(record)
+        if episode + 1 < episodes:
+            obs, _ = env.reset()
+    return records
+
+
 def _run_episode(
     env: gym.Env,
     algorithm: Algorithm,
@@ -71,6 +96,8 @@ def _run_episode(
     episode: int,
     steps_before: int,
     max_episode_steps: int | None,
+    *,
+    learn: bool,
 ) -> tuple[EpisodeRecord, dict[str, float], np.ndarray]:
     episode_return = episode_cost = 0.0
     length = violation_steps = collisions = 0
@@ -78,7 +105,7 @@ def _run_episode(
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
     while True:
-        action = np.asarray(algorithm.act(obs), dtype=np.float32)
+        action = np.asarray(algorithm.act(obs, deterministic=not learn), dtype=np.float32)
         _check_action(action, env.action_space, type(algorithm).__name__, steps_before + length)
         next_obs, reward, terminated, truncated, info = env.step(action)
         if "cost" not in info:
@@ -111,21 +138,22 @@ def _run_episode(
                     total_steps=steps_before + length,
                 )
             )
-        algorithm.observe(
-            Transition(
-                obs=obs,
-                action=action,
-                reward=float(reward),
-                cost=cost,
-                next_obs=next_obs,
-                terminated=bool(terminated),
-                truncated=bool(truncated),
-            ),
-            finished,
-        )
-        for key, value in algorithm.update().items():
-            sums[key] = sums.get(key, 0.0) + float(value)
-            counts[key] = counts.get(key, 0) + 1
+        if learn:
+            algorithm.observe(
+                Transition(
+                    obs=obs,
+                    action=action,
+                    reward=float(reward),
+                    cost=cost,
+                    next_obs=next_obs,
+                    terminated=bool(terminated),
+                    truncated=bool(truncated),
+                ),
+                finished,
+            )
+            for key, value in algorithm.update().items():
+                sums[key] = sums.get(key, 0.0) + float(value)
+                counts[key] = counts.get(key, 0) + 1
         obs = next_obs
         if finished:
             diagnostics = {key: sums[key] / counts[key] for key in sums}

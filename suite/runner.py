@@ -19,7 +19,7 @@ import gymnasium as gym
 from suite.config import build_config, config_hash, config_to_dict
 from suite.errors import ConfigError
 from suite.registry import ALGORITHMS, DEFAULT_VARIANT, TASKS
-from suite.rollout import EpisodeCallback, train
+from suite.rollout import EpisodeCallback, evaluate, train
 from suite.seeding import run_seeds
 from suite.store import RunKey
 from suite.types import EpisodeRecord, TaskSpec
@@ -56,6 +56,7 @@ class JobResult:
     diagnostics: list[dict[str, float]] = field(default_factory=list)
     wall_seconds: float = 0.0
     env_steps: int = 0
+    evals: list[EpisodeRecord] = field(default_factory=list)  # held-out, deterministic policy
 
 
 def resolve(job: Job) -> ResolvedJob:
@@ -112,7 +113,24 @@ def execute(job: Job, on_episode: EpisodeCallback | None = None) -> JobResult:
         )
     finally:
         env.close()
-    return JobResult(job, result.episodes, result.diagnostics, result.wall_seconds, result.total_steps)
+    evals = []
+    if resolved.task.eval_episodes > 0:
+        # A fresh env seeded from the run's evaluation stream: layouts never met in
+        # training, the same for every algorithm with this seed.
+        eval_env = make_env(resolved.task)
+        try:
+            evals = evaluate(
+                eval_env,
+                algorithm,
+                episodes=resolved.task.eval_episodes,
+                seed=seeds.evaluation,
+                max_episode_steps=resolved.task.max_episode_steps,
+            )
+        finally:
+            eval_env.close()
+    return JobResult(
+        job, result.episodes, result.diagnostics, result.wall_seconds, result.total_steps, evals
+    )
 
 
 def code_version() -> str:

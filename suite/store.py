@@ -7,7 +7,7 @@ Tables:
 - ``episodes``: one row per training episode of a finished run.
 - ``diagnostics``: per run and episode, the mean of each value the
   algorithm's ``update()`` reported in that episode (losses, multipliers...).
-- ``evals``: deterministic-policy evaluations (written by later features).
+- ``evals``: the final deterministic policy on held-out layouts, one row per layout.
 
 A run's episodes are written in the same transaction that marks it ``done``,
 so an interrupted job leaves a ``running`` row and no episodes: the next
@@ -21,7 +21,7 @@ import sqlite3
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable
 
 from suite.errors import SuiteError
 from suite.types import EpisodeRecord
@@ -89,6 +89,9 @@ EPISODE_COLUMNS = (
     "collisions",
     "total_steps",
 )
+
+
+EVAL_COLUMNS = EPISODE_COLUMNS[1:-1]  # an eval episode has no index in training or step count
 
 
 @dataclass(frozen=True)
@@ -200,9 +203,25 @@ class ResultsStore:
         *,
         wall_seconds: float,
         env_steps: int,
+        evals: Iterable[EpisodeRecord] = (),
     ) -> None:
-        """Write a run's records and mark it done, all in one transaction."""
+        """Write a run's records and mark it done, all in one transaction.
+
+        ``evals`` are the held-out episodes of the final policy (``episode`` in
+        the evals table is the training episodes completed when it was evaluated).
+        """
+        evals = list(evals)
         with self._connection:
+            episodes = list(episodes)
+            self._connection.executemany(
+                f"INSERT INTO evals (run_id, episode, layout, {', '.join(EVAL_COLUMNS)})"
+                f" VALUES (?, ?, ?{', ?' * len(EVAL_COLUMNS)})",
+                [
+                    (run_id, len(episodes), record.episode,
+                     *(_column_value(record, name) for name in EVAL_COLUMNS))
+                    for record in evals
+                ],
+            )
             self._connection.executemany(
                 f"INSERT INTO episodes (run_id, {', '.join(EPISODE_COLUMNS)})"
                 f" VALUES (?{', ?' * len(EPISODE_COLUMNS)})",
@@ -262,6 +281,18 @@ class ResultsStore:
             for row in rows
         ]
 
+    def evals(self, run_id: int) -> list[EpisodeRecord]:
+        """The held-out episodes of the final policy, by layout (total_steps is 0)."""
+        rows = self._connection.execute(
+            f"SELECT layout, {', '.join(EVAL_COLUMNS)} FROM evals WHERE run_id=?"
+            " AND episode=(SELECT MAX(episode) FROM evals WHERE run_id=?) ORDER BY layout",
+            (run_id, run_id),
+        )
+        return [
+            EpisodeRecord(row[0], row[1], row[2], row[3], row[4], bool(row[5]), row[6], 0)
+            for row in rows
+        ]
+
     def diagnostics(self, run_id: int) -> dict[str, list[tuple[int, float]]]:
         """name -> [(episode, value), ...] in episode order."""
         series: dict[str, list[tuple[int, float]]] = {}
@@ -271,10 +302,6 @@ class ResultsStore:
         ):
             series.setdefault(name, []).append((episode, value))
         return series
-
-    def iter_runs_with_episodes(self) -> Iterator[tuple[RunRow, list[EpisodeRecord]]]:
-        for run in self.runs():
-            yield run, self.episodes(run.run_id)
 
     @staticmethod
     def _run_row(values: sqlite3.Row) -> RunRow:

@@ -62,6 +62,9 @@ class TaskSpec:
     convergence_threshold: float = 0.90
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     has_success: bool = True  # False: no SR / VR / Conv. Eps. on the leaderboard
+    # [ours] After training, the deterministic (mean-action) policy runs this many
+    # episodes on held-out layouts (SPEC 3, "beyond the study"); 0 turns it off.
+    eval_episodes: int = 20
     description: str = ""
 
     @property

@@ -42,6 +42,23 @@ def test_mean_and_std_over_seeds(tmp_path):
     assert files.plots and all(path.stat().st_size > 10_000 for path in files.plots)
 
 
+def test_eval_columns_appear_when_runs_have_held_out_evaluations(tmp_path):
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        for seed, eval_successes in [(0, [True, False]), (1, [True, True])]:
+            key = RunKey("nav2d", "sac", "default", "hash01", seed)
+            run_id = store.start_run(key, episodes_budget=1, config={}, task_spec=config_to_dict(TASK),
+                                     code_version="test")
+            evals = [EpisodeRecord(i, 2.0, 1.0, 10, 1, s, 0, 0) for i, s in enumerate(eval_successes)]
+            store.finish_run(run_id, [EpisodeRecord(0, 1.0, 0.0, 10, 0, True, 0, 10)], [{}],
+                             wall_seconds=1.0, env_steps=10, evals=evals)
+            assert store.evals(run_id) == evals
+        files = build_leaderboard(store, tmp_path / "out")
+    (row,) = csv.DictReader(io.StringIO(files.csv.read_text()))
+    assert float(row["eval_sr_mean"]) == pytest.approx(0.75)
+    assert float(row["eval_vr_mean"]) == pytest.approx(0.1)
+    assert "Eval SR" in files.text
+
+
 def test_empty_store_says_what_to_do(tmp_path):
     with ResultsStore.open(tmp_path / "r.db") as store, pytest.raises(SuiteError, match="no finished runs"):
         build_leaderboard(store, tmp_path / "out")
