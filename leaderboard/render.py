@@ -61,12 +61,12 @@ def markdown_tables(rows: list[LeaderboardRow]) -> str:
         lines = [
             f"## {task_id}",
             "",
-            f"{task.description} Metrics over the {window} of training, "
+            f"{task.description}. Metrics over the {window} of training, "
             f"mean ± std over seeds; Conv. Eps.: first episode with a {task.convergence_window}-episode "
             f"success rate ≥ {task.convergence_threshold:.2f}, mean over the seeds that reached it "
             "(count in brackets)."
             if task.has_success
-            else f"{task.description} Metrics over the {window} of training, mean ± std over seeds.",
+            else f"{task.description}. Metrics over the {window} of training, mean ± std over seeds.",
             "",
             *(
                 [f"Eval columns: the final deterministic policy on {task.eval_episodes} held-out "

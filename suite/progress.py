@@ -28,11 +28,10 @@ class RunProgress:
         self.console = console or Console(stderr=True)
         self._progress = Progress(
             TextColumn("{task.description}"),
-            BarColumn(),
+            BarColumn(bar_width=16),
             MofNCompleteColumn(),
-            TextColumn("eps"),
-            TextColumn("SR {task.fields[sr]:.2f}  VR {task.fields[vr]:.3f}"),
-            TextColumn("{task.fields[rate]:>7,.0f} steps/s"),
+            TextColumn("SR {task.fields[sr]:.2f} VR {task.fields[vr]:.3f}"),
+            TextColumn("{task.fields[rate]:>6,.0f} st/s"),
             TimeElapsedColumn(),
             TimeRemainingColumn(),
             console=self.console,

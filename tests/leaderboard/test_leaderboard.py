@@ -12,7 +12,7 @@ from suite.store import ResultsStore, RunKey
 from suite.types import EpisodeRecord, TaskSpec
 
 TASK = TaskSpec(id="nav2d", env_id="SafeNav2D-v0", episodes=4, metric_window=4,
-                convergence_window=2, description="test task.")
+                convergence_window=2, description="test task")
 
 
 def add_run(store, seed, successes, violations, algorithm="sac"):
