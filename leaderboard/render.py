@@ -69,8 +69,11 @@ def markdown_tables(rows: list[LeaderboardRow]) -> str:
             else f"{task.description}. Metrics over the {window} of training, mean ± std over seeds.",
             "",
             *(
-                [f"Eval columns: the final deterministic policy on {task.eval_episodes} held-out "
-                 "layouts per seed.", ""]
+                [
+                    (f"Eval columns: the final deterministic policy on {task.eval_episodes} "
+                     "held-out layouts per seed."),
+                    "",
+                ]
                 if "eval_return" in metrics
                 else []
             ),

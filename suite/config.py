@@ -6,7 +6,8 @@ import dataclasses
 import hashlib
 import json
 import typing
-from typing import Any, Mapping, TypeVar
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 from suite.errors import ConfigError
 

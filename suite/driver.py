@@ -11,10 +11,10 @@ from dataclasses import dataclass, field
 
 from suite.config import config_to_dict
 from suite.executors import Executor, JobFailed
+from suite.metrics import run_metrics
 from suite.progress import RunProgress
 from suite.runner import Job, ResolvedJob, code_version, task_to_dict
 from suite.store import ResultsStore
-from suite.metrics import run_metrics
 
 
 @dataclass

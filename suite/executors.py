@@ -8,12 +8,13 @@ process itself for one worker).
 
 from __future__ import annotations
 
-import concurrent.futures as futures
 import multiprocessing
 import os
 import queue
 import traceback
-from typing import Callable, Iterator, Protocol
+from collections.abc import Callable, Iterator
+from concurrent import futures
+from typing import Protocol
 
 from suite.errors import SuiteError
 from suite.runner import Job, JobResult, execute
@@ -75,7 +76,7 @@ class LocalExecutor:
                 )
             except SuiteError as error:
                 result = error
-            except Exception as error:  # a bug in an algorithm: record it, run the rest
+            except Exception as error:  # noqa: BLE001  (a bug in an algorithm: record it, run the rest)
                 result = JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc())
             yield job, result
 
@@ -109,16 +110,16 @@ class LocalExecutor:
             pool.shutdown(wait=True)
 
 
-def _pool_worker(job: Job, events: "queue.Queue") -> JobResult:
+def _pool_worker(job: Job, events: queue.Queue) -> JobResult:
     try:
         return execute(job, lambda record, _diagnostics, rate: events.put((job, record, rate)))
     except SuiteError:
         raise
-    except Exception as error:
+    except Exception as error:  # noqa: BLE001  (carried to the driver with its traceback)
         raise JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc()) from None
 
 
-def _drain(events: "queue.Queue", on_episode: EpisodeProgress) -> None:
+def _drain(events: queue.Queue, on_episode: EpisodeProgress) -> None:
     while True:
         try:
             job, record, rate = events.get_nowait()

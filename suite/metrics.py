@@ -15,8 +15,8 @@ inclusive range ``task.metric_range`` when the task sets one (the sweeps).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -35,7 +35,7 @@ class EpisodeArrays:
     collisions: np.ndarray
 
     @classmethod
-    def from_records(cls, records: Sequence[EpisodeRecord]) -> "EpisodeArrays":
+    def from_records(cls, records: Sequence[EpisodeRecord]) -> EpisodeArrays:
         def column(name: str, dtype: type) -> np.ndarray:
             return np.array([getattr(record, name) for record in records], dtype=dtype)
 

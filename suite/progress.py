@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import deque
+from typing import Self
 
 from rich.console import Console
 from rich.progress import (
@@ -40,7 +41,7 @@ class RunProgress:
         self._ids: dict[Job, TaskID] = {}
         self._recent: dict[Job, deque[tuple[bool, float]]] = {}
 
-    def __enter__(self) -> "RunProgress":
+    def __enter__(self) -> RunProgress:
         self._progress.__enter__()
         return self
 

@@ -19,9 +19,10 @@ from __future__ import annotations
 import json
 import sqlite3
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from suite.errors import SuiteError
 from suite.types import EpisodeRecord
@@ -124,7 +125,7 @@ class ResultsStore:
         self.path = path
 
     @classmethod
-    def open(cls, path: str | Path) -> "ResultsStore":
+    def open(cls, path: str | Path) -> ResultsStore:
         path = Path(path)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,7 +145,7 @@ class ResultsStore:
     def close(self) -> None:
         self._connection.close()
 
-    def __enter__(self) -> "ResultsStore":
+    def __enter__(self) -> ResultsStore:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -6,8 +6,9 @@ The flow is: task spec -> runner -> (env <-> algorithm) -> per-episode records
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 

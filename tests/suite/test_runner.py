@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from algos.random_policy import RandomPolicy
 from suite.cli import main
 from suite.driver import run_jobs
 from suite.errors import InvalidActionError
@@ -15,8 +16,6 @@ from suite.rollout import train
 from suite.runner import Job, execute, make_env, resolve
 from suite.store import ResultsStore
 from tasks import NAV2D
-
-from algos.random_policy import RandomPolicy
 
 
 class NaNPolicy(RandomPolicy):
@@ -75,7 +74,7 @@ def test_nan_action_fails_the_run_cleanly(tmp_path):
         resolved = [resolve(Job("nav2d", "nan-policy", 0, episodes=2))]
         with RunProgress() as progress:
             summary = run_jobs(resolved, store, LocalExecutor(1), progress)
-        (job, message), = summary.failed
+        ((_job, message),) = summary.failed
         assert "non-finite action [nan, nan] at step 4" in message
         (run,) = store.runs(status="failed")
         assert store.episodes(run.run_id) == []

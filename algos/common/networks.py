@@ -1,0 +1,280 @@
+"""Networks shared by the SAC family (SPEC 4.1-4.3): MLPs, the tanh-squashed
+Gaussian actor, twin Q critics, target copies and soft (polyak) updates.
+
+Actors work in the unit box [-1, 1]^act_dim. :class:`ActionScale` maps those
+actions to a Box action space with other finite bounds and back; for the
+suite's envs (Box(-1, 1)) it is the identity.
+
+The squashed Gaussian: u = mean + std * noise, noise ~ N(0, I), a = tanh(u), so
+
+    log pi(a|s) = sum_j [ log N(u_j; mean_j, std_j) - log(1 - tanh(u_j)^2) ]
+
+with the change-of-variables term in the stable form
+
+    log(1 - tanh(u)^2) = 2 * (log 2 - u - softplus(-2 u)),
+
+which stays finite where tanh(u) rounds to +-1 in float32.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from suite.errors import SuiteError
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "elu": nn.ELU,
+    "gelu": nn.GELU,
+    "silu": nn.SiLU,
+}
+
+Activation = str | Callable[[], nn.Module]
+
+# Defaults of the log-std clamp (as in Spinning Up and Stable-Baselines3).
+LOG_STD_MIN = -20.0
+LOG_STD_MAX = 2.0
+
+_LOG_2 = math.log(2.0)
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def _activation_factory(activation: Activation) -> Callable[[], nn.Module]:
+    if isinstance(activation, str):
+        try:
+            return ACTIVATIONS[activation]
+        except KeyError:
+            raise SuiteError(
+                f"unknown activation {activation!r}; choose one of {', '.join(sorted(ACTIVATIONS))}"
+            ) from None
+    return activation
+
+
+def mlp(
+    in_dim: int,
+    hidden: Sequence[int],
+    out_dim: int,
+    activation: Activation = "relu",
+    output_activation: Activation | None = None,
+) -> nn.Sequential:
+    """Linear layers ``in_dim -> hidden[0] -> ... -> out_dim`` with ``activation`` between them.
+
+    ``activation`` is a name from :data:`ACTIVATIONS` or a module factory
+    (``nn.ReLU``). The output layer is linear unless ``output_activation`` is given.
+    """
+    make_activation = _activation_factory(activation)
+    sizes = [int(in_dim), *(int(width) for width in hidden), int(out_dim)]
+    layers: list[nn.Module] = []
+    for index, (fan_in, fan_out) in enumerate(itertools.pairwise(sizes)):
+        layers.append(nn.Linear(fan_in, fan_out))
+        if index < len(sizes) - 2:
+            layers.append(make_activation())
+    if output_activation is not None:
+        layers.append(_activation_factory(output_activation)())
+    return nn.Sequential(*layers)
+
+
+def tanh_log_abs_det_jacobian(pre_tanh: torch.Tensor) -> torch.Tensor:
+    """Elementwise log|d tanh(u)/du| = log(1 - tanh(u)^2), in the stable form."""
+    return 2.0 * (_LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))
+
+
+def squashed_gaussian_log_prob(
+    noise: torch.Tensor, log_std: torch.Tensor, pre_tanh: torch.Tensor
+) -> torch.Tensor:
+    """log pi(tanh(u)) for u = mean + exp(log_std) * noise, summed over the action axis.
+
+    ``noise``, ``log_std`` and ``pre_tanh`` are (B, act_dim); the result is (B,).
+    The Gaussian density is written with ``noise`` directly (rather than
+    (u - mean) / std), which is exact and avoids dividing by a tiny std.
+    """
+    gaussian = -0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI  # (B, act_dim)
+    return (gaussian - tanh_log_abs_det_jacobian(pre_tanh)).sum(dim=-1)  # (B,)
+
+
+class SquashedGaussianActor(nn.Module):
+    """pi(a|s): a Gaussian over pre-tanh actions with state-dependent mean and log-std.
+
+    A shared MLP trunk feeds two linear heads, the mean and the log-std; the
+    log-std is clamped to [log_std_min, log_std_max]. Actions lie in (-1, 1)^act_dim.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (128, 128),
+        activation: Activation = "relu",
+        log_std_min: float = LOG_STD_MIN,
+        log_std_max: float = LOG_STD_MAX,
+    ) -> None:
+        super().__init__()
+        if not log_std_min < log_std_max:
+            raise SuiteError(f"log_std_min {log_std_min} must be below log_std_max {log_std_max}")
+        hidden = tuple(hidden)
+        if hidden:
+            self.trunk: nn.Module = mlp(
+                obs_dim, hidden[:-1], hidden[-1], activation, output_activation=activation
+            )
+            features = hidden[-1]
+        else:
+            self.trunk = nn.Identity()
+            features = obs_dim
+        self.mean_head = nn.Linear(features, act_dim)
+        self.log_std_head = nn.Linear(features, act_dim)
+        self.act_dim = int(act_dim)
+        self.log_std_min = float(log_std_min)
+        self.log_std_max = float(log_std_max)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pre-tanh mean and the clamped log-std, both (B, act_dim)."""
+        features = self.trunk(obs)  # (B, hidden[-1])
+        mean = self.mean_head(features)  # (B, act_dim)
+        log_std = self.log_std_head(features).clamp(self.log_std_min, self.log_std_max)
+        return mean, log_std
+
+    def sample(
+        self, obs: torch.Tensor, *, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised sample a = tanh(mean + std * noise) and its log-prob.
+
+        The noise comes from ``generator`` (never the global RNG). Returns the
+        action (B, act_dim) and log pi(a|s) (B,); gradients flow through both.
+        """
+        mean, log_std = self(obs)
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        pre_tanh = mean + log_std.exp() * noise  # (B, act_dim)
+        return torch.tanh(pre_tanh), squashed_gaussian_log_prob(noise, log_std, pre_tanh)
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action tanh(mean), (B, act_dim)."""
+        mean, _ = self(obs)
+        return torch.tanh(mean)
+
+
+class TwinQ(nn.Module):
+    """Two independent Q networks Q^1, Q^2 on concat(obs, action), for clipped double-Q."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (64, 64),
+        activation: Activation = "relu",
+    ) -> None:
+        super().__init__()
+        self.q1 = mlp(obs_dim + act_dim, hidden, 1, activation)
+        self.q2 = mlp(obs_dim + act_dim, hidden, 1, activation)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q^1(s, a) and Q^2(s, a), each (B,)."""
+        inputs = torch.cat([obs, action], dim=-1)  # (B, obs_dim + act_dim)
+        return self.q1(inputs).squeeze(-1), self.q2(inputs).squeeze(-1)
+
+
+def target_copy(network: nn.Module) -> nn.Module:
+    """A frozen deep copy of ``network`` to serve as its target (no gradients)."""
+    target = copy.deepcopy(network)
+    target.requires_grad_(False)
+    return target
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak update of the parameters: target <- (1 - tau) * target + tau * source."""
+    for target_parameter, source_parameter in zip(
+        target.parameters(), source.parameters(), strict=True
+    ):
+        target_parameter.mul_(1.0 - tau).add_(source_parameter, alpha=tau)
+
+
+@torch.no_grad()
+def hard_update(target: nn.Module, source: nn.Module) -> None:
+    """Copy the parameters of ``source`` into ``target``."""
+    for target_parameter, source_parameter in zip(
+        target.parameters(), source.parameters(), strict=True
+    ):
+        target_parameter.copy_(source_parameter)
+
+
+@contextmanager
+def frozen_parameters(*modules: nn.Module) -> Iterator[None]:
+    """Turn off gradients for the modules' parameters inside the block.
+
+    Used for the actor step: the actor loss goes through the critic, whose
+    weight gradients are not wanted there (and would cost a backward pass).
+    """
+    saved = [
+        (parameter, parameter.requires_grad)
+        for module in modules
+        for parameter in module.parameters()
+    ]
+    for parameter, _ in saved:
+        parameter.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for parameter, requires_grad in saved:
+            parameter.requires_grad_(requires_grad)
+
+
+def optimizer_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """zero_grad, backward, step."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
+class ActionScale:
+    """Affine map between the actor's unit box [-1, 1]^act_dim and a Box action space."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        self.low = np.asarray(low, dtype=np.float32)
+        self.high = np.asarray(high, dtype=np.float32)
+        if self.low.shape != self.high.shape or self.low.ndim != 1:
+            raise SuiteError(f"action bounds must be 1-D of one shape, got {low!r} and {high!r}")
+        if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))):
+            raise SuiteError("the action space needs finite bounds for a squashed actor")
+        if not np.all(self.high > self.low):
+            raise SuiteError(f"action bounds need high > low, got {low!r} and {high!r}")
+        self.is_unit = bool(np.all(self.low == -1.0) and np.all(self.high == 1.0))
+        self._half_range = (self.high - self.low) / 2.0  # (act_dim,)
+
+    @classmethod
+    def from_space(cls, space: gym.Space) -> ActionScale:
+        """The scale of a 1-D Box with finite bounds; anything else is refused."""
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+            raise SuiteError(
+                f"this algorithm needs a 1-D Box action space with finite bounds, got {space!r}"
+            )
+        return cls(space.low, space.high)
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.low.shape[0])
+
+    def to_env(self, unit_action: np.ndarray) -> np.ndarray:
+        """[-1, 1] -> [low, high], float32."""
+        unit_action = np.asarray(unit_action, dtype=np.float32)
+        if self.is_unit:
+            return unit_action
+        return (self.low + (unit_action + 1.0) * self._half_range).astype(np.float32)
+
+    def to_unit(self, env_action: np.ndarray) -> np.ndarray:
+        """[low, high] -> [-1, 1] (clipped), float32."""
+        env_action = np.asarray(env_action, dtype=np.float32)
+        if self.is_unit:
+            return env_action
+        unit = (env_action - self.low) / self._half_range - 1.0
+        return np.clip(unit, -1.0, 1.0).astype(np.float32)
