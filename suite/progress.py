@@ -41,7 +41,7 @@ class RunProgress:
         self._ids: dict[Job, TaskID] = {}
         self._recent: dict[Job, deque[tuple[bool, float]]] = {}
 
-    def __enter__(self) -> RunProgress:
+    def __enter__(self) -> Self:
         self._progress.__enter__()
         return self
 

@@ -3,8 +3,8 @@
 Importing this package registers every task with the suite's registry.
 """
 
-from tasks.nav2d import NAV2D, NAV2D_HARD
 from suite.registry import register_task
+from tasks.nav2d import NAV2D, NAV2D_HARD
 
 for _task in (NAV2D, NAV2D_HARD):
     register_task(_task)
