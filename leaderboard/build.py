@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from leaderboard.aggregate import collect
+from leaderboard.diagnostics import diagnostic_plots
 from leaderboard.render import csv_table, learning_curves, markdown_tables
 from suite.errors import SuiteError
 from suite.store import ResultsStore
@@ -35,8 +36,14 @@ def build_leaderboard(
     except OSError as error:
         raise SuiteError(f"cannot create the output directory {str(out_dir)!r} ({error}); pass --out") from error
     plots = learning_curves(rows, out_dir)
+    diagnostics = diagnostic_plots(store, rows, out_dir)
     text = "# Leaderboard\n\n" + markdown_tables(rows)
     text += "\n" + "\n".join(f"![{path.stem}]({path.name})" for path in plots) + "\n"
+    if diagnostics:
+        text += "\n## Training diagnostics\n\n" + "\n".join(
+            f"![{path.stem}]({path.name})" for path in diagnostics
+        ) + "\n"
+    plots = plots + diagnostics
     markdown_path = out_dir / "leaderboard.md"
     csv_path = out_dir / "leaderboard.csv"
     markdown_path.write_text(text)

@@ -15,13 +15,14 @@ TASK = TaskSpec(id="nav2d", env_id="SafeNav2D-v0", episodes=4, metric_window=4,
                 convergence_window=2, description="test task")
 
 
-def add_run(store, seed, successes, violations, algorithm="sac"):
+def add_run(store, seed, successes, violations, algorithm="sac", diagnostics=None):
     key = RunKey("nav2d", algorithm, "default", "hash01", seed)
     run_id = store.start_run(key, episodes_budget=4, config={}, task_spec=config_to_dict(TASK),
                              code_version="test")
     episodes = [EpisodeRecord(i, 1.0, float(v), 10, v, s, 0, 10 * (i + 1))
                 for i, (s, v) in enumerate(zip(successes, violations))]
-    store.finish_run(run_id, episodes, [{} for _ in episodes], wall_seconds=1.0, env_steps=40)
+    store.finish_run(run_id, episodes, diagnostics or [{} for _ in episodes], wall_seconds=1.0,
+                     env_steps=40)
 
 
 def test_mean_and_std_over_seeds(tmp_path):
@@ -57,6 +58,24 @@ def test_eval_columns_appear_when_runs_have_held_out_evaluations(tmp_path):
     assert float(row["eval_sr_mean"]) == pytest.approx(0.75)
     assert float(row["eval_vr_mean"]) == pytest.approx(0.1)
     assert "Eval SR" in files.text
+
+
+def test_diagnostics_plot_per_row_with_seed_means(tmp_path):
+    from leaderboard.aggregate import collect
+    from leaderboard.diagnostics import seed_mean_series
+
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        for seed, lam in [(0, 0.1), (1, 0.3)]:
+            diagnostics = [{}, {"lam": lam, "W_A": 0.5, "W_B": 0.5}, {"lam": lam * 2}, {}]
+            add_run(store, seed, [True] * 4, [0] * 4, algorithm="ds-ahp-sac", diagnostics=diagnostics)
+        add_run(store, 0, [True] * 4, [0] * 4)  # no diagnostics: no figure
+        (row, _) = collect(store)
+        episodes, lam = seed_mean_series(store, row)["lam"]
+        assert episodes.tolist() == [2, 3] and lam.tolist() == pytest.approx([0.2, 0.4])
+        files = build_leaderboard(store, tmp_path / "out")
+    names = [path.name for path in files.plots]
+    assert "diagnostics_nav2d_ds-ahp-sac.png" in names
+    assert not any(name.startswith("diagnostics_nav2d_sac") for name in names)
 
 
 def test_empty_store_says_what_to_do(tmp_path):
