@@ -15,3 +15,17 @@ register_algorithm(
     "algos.sac:SAC",
     description="Soft Actor-Critic, twin Q, auto-tuned temperature; ignores cost (SPEC 4.1)",
 )
+register_algorithm(
+    "ds-ahp-sac",
+    "algos.ds_ahp_sac:DSAHPSAC",
+    description=(
+        "DS-AHP-SAC, the study's method: dual-stream (navigation/safety) twin Q, curriculum "
+        "safety weight, four-tier replay sampled by dynamic AHP weights (SPEC 4.2)"
+    ),
+    variants={
+        # SPEC 4.2 ablations, as plain config overrides of DSAHPSACConfig.
+        "no-ds": {"critic": "single-stream-lagrangian"},
+        "no-ahp": {"replay_weighting": "uniform-tiers"},
+        "static-ahp": {"static_criteria": True},
+    },
+)
