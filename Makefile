@@ -16,9 +16,10 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
-# A short benchmark: SAC on nav2d, 2 seeds, 60 episodes (a few minutes on 2 cores).
+# A short benchmark: SAC and DS-AHP-SAC on nav2d, 2 seeds, 100 episodes (a few minutes
+# on 2 cores; the full study budget is 500 episodes, 5 seeds: drop --episodes and --seeds).
 run: $(STAMP)
-	$(BIN)/suite run --task nav2d --algo sac --seeds 0-1 --episodes 60 --db $(DB)
+	$(BIN)/suite run --task nav2d --algo sac,ds-ahp-sac --seeds 0-1 --episodes 100 --db $(DB)
 	$(BIN)/suite leaderboard --db $(DB) --out $(OUT)
 
 test: $(STAMP)
