@@ -29,3 +29,20 @@ register_algorithm(
         "static-ahp": {"static_criteria": True},
     },
 )
+register_algorithm(
+    "ppo-lag",
+    "algos.ppo_lag:PPOLagrangian",
+    description=(
+        "PPO-Lagrangian: clipped PPO with reward and cost GAE, separate value networks, a "
+        "Lagrange multiplier on the episode cost (SPEC 4.4); variant pid: Stooke et al.'s PID form"
+    ),
+    variants={"pid": {"multiplier": "pid"}},
+)
+register_algorithm(
+    "cpo",
+    "algos.cpo:CPO",
+    description=(
+        "Constrained Policy Optimization: trust region KL <= 0.01 by conjugate gradient, the "
+        "dual solution of the constrained step, infeasible recovery, line search (SPEC 4.5)"
+    ),
+)

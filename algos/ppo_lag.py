@@ -1,0 +1,424 @@
+"""PPO-Lagrangian (SPEC 4.4): clipped PPO with GAE for the reward and the cost, separate
+reward and cost value networks, and a Lagrange multiplier on the episode cost.
+
+Schulman et al. (2017), "Proximal Policy Optimization Algorithms", with GAE
+(Schulman et al. 2016), made constrained as in Ray, Achiam and Amodei (2019),
+"Benchmarking Safe Exploration in Deep Reinforcement Learning"; the PID
+multiplier is Stooke, Achiam and Abbeel (2020). The labels (4.4a)-(4.4f) are
+ours, under SPEC section 4.4. One update per rollout of T steps collected by
+pi_old (the policy before the update); expectations are means over the
+rollout or over a mini-batch of it:
+
+    (4.4a) advantages   A_r, R_r = GAE(r, V_r), A_c, R_c = GAE(c, V_c)
+                        (gamma, gae_lambda; bootstrapped at truncations and
+                        at the rollout cut, not at terminations: algos.common.gae)
+    (4.4b) multiplier   J_c = mean cost of the episodes that finished in the
+                        rollout, d = task.episode_cost_limit (0.30 x 300):
+                        gradient: lam <- clip(lam + lr * (J_c - d), 0, lam_max)
+                        pid:      lam <- PID(J_c - d)  (algos.common.pid_lagrange)
+                        once per rollout, before the policy update; skipped
+                        when no episode finished in the rollout
+    (4.4c) advantage    A = (A_r - lam * A_c) / (1 + lam), then normalised to
+                        zero mean and unit std over the rollout
+    (4.4d) policy loss  rho = pi(a|s) / pi_old(a|s),
+                        L_pi = -E[min(rho * A, clip(rho, 1 - eps, 1 + eps) * A)]
+                               - c_H * E[H(pi(.|s))]
+    (4.4e) value losses L_V = E[(V_r(s) - R_r)^2],  L_Vc = E[(V_c(s) - R_c)^2]
+    (4.4f) optimisation ``epochs`` passes over the rollout in shuffled
+                        mini-batches; each mini-batch takes one Adam step on
+                        each of L_pi, L_V, L_Vc, gradients clipped to
+                        ``max_grad_norm``; an optional early stop when a
+                        pass's mean approximate KL exceeds 1.5 x ``target_kl``.
+
+Choices [ours] where the papers and SPEC leave room:
+
+- (4.4c) combines the *raw* advantages, so lam keeps its meaning of reward
+  traded per unit of cost (on the tradeoff bandit of tests/probe_envs.py the
+  right multiplier is 2 in those units), and divides by 1 + lam so that the
+  combined advantage stays on the reward's scale as lam grows (OmniSafe's
+  PPOLag; Ray et al.'s form divides the objective by 1 + lam, the same
+  thing). The normalisation that follows is PPO's usual advantage
+  normalisation, over the whole rollout; it makes the 1 / (1 + lam) factor
+  immaterial, but keeps the relative weight of reward and cost. The clip
+  acts on the combined advantage, as in OmniSafe (Ray et al. clip only the
+  reward term and leave the cost surrogate unclipped).
+- the multiplier is measured in episode-cost units (SPEC 4.4: 0.30 x
+  episode length per episode) with lr 0.01, SPEC 4.3's value: once per
+  2048-step rollout against episode-scale errors, its reaction per
+  environment step is of the order of SAC-Lag's per-step one.
+- the policy is a Gaussian whose samples are clipped to the action box
+  (algos.common.policies explains why), tanh MLPs, orthogonal
+  initialisation: the usual PPO set-up.
+
+The loss functions are module-level and pure, so they can be tested by hand.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from algos.common.lagrange import LagrangeMultiplier
+from algos.common.networks import ActionScale
+from algos.common.pid_lagrange import PIDLagrangeMultiplier
+from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork
+from algos.common.rollout_buffer import (
+    RolloutCollector,
+    RolloutData,
+    minibatch_indices,
+    normalize,
+)
+from algos.common.seeding import (
+    derive_seed,
+    numpy_rng_state,
+    set_numpy_rng_state,
+    torch_generator,
+    torch_seeded,
+)
+from suite.errors import SuiteError
+from suite.types import EpisodeRecord, TaskSpec, Transition
+
+# ---------------------------------------------------------------------------
+# Loss maths (pure functions on tensors; shapes: B = mini-batch size)
+# ---------------------------------------------------------------------------
+
+
+def combined_advantage(
+    advantage_reward: torch.Tensor, advantage_cost: torch.Tensor, lam: float
+) -> torch.Tensor:
+    """(4.4c) (A_r - lam * A_c) / (1 + lam), (T,), before normalisation."""
+    return (advantage_reward - lam * advantage_cost) / (1.0 + lam)
+
+
+def clipped_surrogate_loss(
+    log_prob: torch.Tensor,
+    old_log_prob: torch.Tensor,
+    advantage: torch.Tensor,
+    *,
+    clip_ratio: float,
+) -> torch.Tensor:
+    """(4.4d) without the entropy term: -E[min(rho A, clip(rho, 1 - eps, 1 + eps) A)]; inputs (B,)."""
+    ratio = torch.exp(log_prob - old_log_prob)  # (B,)
+    clipped = torch.clamp(ratio, 1.0 - clip_ratio, 1.0 + clip_ratio)
+    return -torch.minimum(ratio * advantage, clipped * advantage).mean()
+
+
+def clip_fraction(
+    log_prob: torch.Tensor, old_log_prob: torch.Tensor, *, clip_ratio: float
+) -> float:
+    """The fraction of samples whose ratio lies outside [1 - eps, 1 + eps]."""
+    ratio = torch.exp(log_prob - old_log_prob)
+    return float(((ratio - 1.0).abs() > clip_ratio).float().mean().item())
+
+
+def approximate_kl(log_prob: torch.Tensor, old_log_prob: torch.Tensor) -> torch.Tensor:
+    """E[(rho - 1) - log rho], an unbiased, non-negative estimate of KL(pi_old || pi)
+    from samples of pi_old (Schulman's "k3" estimator)."""
+    log_ratio = log_prob - old_log_prob
+    return (torch.exp(log_ratio) - 1.0 - log_ratio).mean()
+
+
+def value_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(4.4e) E[(V(s) - R)^2]; inputs (B,), ``target`` detached."""
+    return F.mse_loss(prediction, target)
+
+
+# ---------------------------------------------------------------------------
+# The algorithm
+# ---------------------------------------------------------------------------
+
+Multiplier = LagrangeMultiplier | PIDLagrangeMultiplier
+
+
+@dataclass(frozen=True)
+class PPOLagConfig:
+    """PPO-Lagrangian settings; SPEC 4's shared defaults unless marked [ours]."""
+
+    actor_hidden: tuple[int, ...] = (128, 128)  # policy mean MLP widths
+    value_hidden: tuple[int, ...] = (64, 64)  # widths of each value network (V_r, V_c)
+    activation: str = "tanh"  # hidden activation [ours, the usual PPO choice]
+    log_std_init: float = DEFAULT_LOG_STD_INIT  # initial log sigma of the policy [ours]
+    actor_lr: float = 3e-4  # Adam learning rate of the policy
+    value_lr: float = 3e-4  # Adam learning rate of each value network
+    gamma: float = 0.99  # discount of reward and cost
+    gae_lambda: float = 0.95  # GAE lambda, reward and cost [ours, Schulman et al.]
+    rollout_length: int = 2048  # env steps per rollout (one update each) [ours, PPO's]
+    epochs: int = 10  # passes over each rollout [ours, PPO's]
+    batch_size: int = 256  # mini-batch size (SPEC 4's batch; 8 mini-batches per pass)
+    clip_ratio: float = 0.2  # PPO clip epsilon [ours, Schulman et al.]
+    entropy_coefficient: float = 0.0  # c_H in (4.4d) [ours, as OmniSafe and SB3]
+    max_grad_norm: float = 0.5  # gradient-norm clip of each network [ours, SB3]
+    target_kl: float | None = None  # early stop at 1.5 x this approx KL; None: off [ours]
+    normalize_advantage: bool = True  # normalise the combined advantage (4.4c) [ours]
+    multiplier: Literal["gradient", "pid"] = "gradient"  # update rule of lam (4.4b)
+    multiplier_init: float = 0.0  # lam before the first update [ours]
+    multiplier_lr: float = 0.01  # gradient form's lr, episode-cost units [ours: SPEC 4.3's value]
+    multiplier_max: float = 100.0  # upper clip of lam [ours, OmniSafe's penalty_max]
+    pid_kp: float = 0.1  # PID proportional gain [ours, OmniSafe's]
+    pid_ki: float = 0.01  # PID integral gain (= the gradient form's lr) [ours]
+    pid_kd: float = 0.01  # PID derivative gain, on the cost [ours, OmniSafe's]
+    pid_derivative_delay: int = 1  # updates between the costs differenced [Stooke et al. Alg. 2]
+    pid_proportional_ema: float = 0.0  # EMA rate of the P term; 0: none [Stooke et al. Alg. 2]
+    pid_derivative_ema: float = 0.0  # EMA rate of the cost in the D term; 0: none [Alg. 2]
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
+        for name in ("actor_lr", "value_lr", "clip_ratio", "max_grad_norm", "multiplier_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("rollout_length", "epochs", "batch_size", "pid_derivative_delay"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.multiplier not in ("gradient", "pid"):
+            raise ValueError(f"multiplier must be 'gradient' or 'pid', got {self.multiplier!r}")
+        if not 0.0 <= self.multiplier_init <= self.multiplier_max:
+            raise ValueError(
+                f"multiplier_init {self.multiplier_init} is outside [0, {self.multiplier_max}]"
+            )
+        for name in ("entropy_coefficient", "pid_kp", "pid_ki", "pid_kd"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("pid_proportional_ema", "pid_derivative_ema"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if self.target_kl is not None and not self.target_kl > 0:
+            raise ValueError(f"target_kl must be positive or None, got {self.target_kl}")
+        if any(width < 1 for width in (*self.actor_hidden, *self.value_hidden)):
+            raise ValueError("hidden widths must be positive")
+
+
+def make_multiplier(config: PPOLagConfig, episode_cost_limit: float) -> Multiplier:
+    """The (4.4b) multiplier the config names, on episode costs against ``episode_cost_limit``."""
+    if config.multiplier == "pid":
+        return PIDLagrangeMultiplier(
+            cost_limit=episode_cost_limit,
+            kp=config.pid_kp,
+            ki=config.pid_ki,
+            kd=config.pid_kd,
+            initial_value=config.multiplier_init,
+            upper=config.multiplier_max,
+            derivative_delay=config.pid_derivative_delay,
+            proportional_ema=config.pid_proportional_ema,
+            derivative_ema=config.pid_derivative_ema,
+        )
+    return LagrangeMultiplier(
+        cost_limit=episode_cost_limit,
+        initial_value=config.multiplier_init,
+        lr=config.multiplier_lr,
+        lower=0.0,
+        upper=config.multiplier_max,
+    )
+
+
+class PPOLagrangian:
+    """PPO-Lagrangian (SPEC 4.4), driven by :func:`suite.rollout.train`."""
+
+    Config = PPOLagConfig
+
+    def __init__(
+        self,
+        *,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        task: TaskSpec,
+        config: PPOLagConfig,
+        rng: np.random.Generator,
+    ) -> None:
+        if not isinstance(observation_space, gym.spaces.Box):
+            raise SuiteError(f"PPO-Lag needs a Box observation space, got {observation_space!r}")
+        self.config = config
+        self.task = task
+        self.action_scale = ActionScale.from_space(action_space)
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.act_dim = self.action_scale.act_dim
+
+        # Every random stream fans out from ``rng``, drawn here once: network
+        # initialisation, action noise, mini-batch shuffling.
+        self._rng = rng
+        network_seed = derive_seed(rng)
+        act_generator = torch_generator(derive_seed(rng))
+        self._minibatch_rng = np.random.default_rng(derive_seed(rng))
+
+        with torch_seeded(network_seed):
+            self.policy = GaussianPolicy(
+                self.obs_dim,
+                self.act_dim,
+                config.actor_hidden,
+                config.activation,
+                config.log_std_init,
+            )
+            self.value_reward = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
+            self.value_cost = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
+        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.actor_lr)
+        self.value_reward_optimizer = torch.optim.Adam(
+            self.value_reward.parameters(), lr=config.value_lr
+        )
+        self.value_cost_optimizer = torch.optim.Adam(
+            self.value_cost.parameters(), lr=config.value_lr
+        )
+        self.multiplier = make_multiplier(config, task.episode_cost_limit)
+        self.collector = RolloutCollector(
+            policy=self.policy,
+            value_reward=self.value_reward,
+            value_cost=self.value_cost,
+            action_scale=self.action_scale,
+            obs_dim=self.obs_dim,
+            rollout_length=config.rollout_length,
+            generator=act_generator,
+        )
+        self.env_steps = 0
+        self.episodes_done = 0
+        self.updates = 0  # rollouts learned from
+
+    @property
+    def lam(self) -> float:
+        """The current Lagrange multiplier."""
+        return self.multiplier.value
+
+    # -- the Algorithm protocol ------------------------------------------------
+
+    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
+        """The clipped mean if ``deterministic``, else a clipped sample of pi(.|s)."""
+        return self.collector.act(obs, deterministic=deterministic)
+
+    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
+        self.collector.observe(transition, finished_episodes)
+        self.env_steps += 1
+        self.episodes_done += len(finished_episodes)
+
+    def update(self) -> dict[str, float]:
+        """Learn from the rollout once it is full (4.4a-f); its diagnostics, or {}."""
+        if not self.collector.ready:
+            return {}
+        config = self.config
+        data = self.collector.finish(gamma=config.gamma, gae_lambda=config.gae_lambda)  # (4.4a)
+        diagnostics: dict[str, float] = {}
+        mean_episode_cost = self.collector.mean_episode_cost()
+        if mean_episode_cost is not None:  # (4.4b)
+            self.multiplier.update(mean_episode_cost)
+            diagnostics["mean_episode_cost"] = mean_episode_cost
+        lam = self.multiplier.value
+        advantage = combined_advantage(data.advantage_reward, data.advantage_cost, lam)  # (4.4c)
+        if config.normalize_advantage:
+            advantage = normalize(advantage)
+        diagnostics.update(self._optimise(data, advantage))
+        diagnostics["lam"] = lam
+        self.collector.reset()
+        self.updates += 1
+        return diagnostics
+
+    # -- learning ----------------------------------------------------------------
+
+    def _optimise(self, data: RolloutData, advantage: torch.Tensor) -> dict[str, float]:
+        """(4.4d-f) the mini-batch passes over one rollout."""
+        config = self.config
+        totals = {
+            "policy_loss": 0.0,
+            "value_loss": 0.0,
+            "cost_value_loss": 0.0,
+            "entropy": 0.0,
+            "approx_kl": 0.0,
+            "clip_fraction": 0.0,
+        }
+        steps = 0
+        epochs_done = 0
+        for _ in range(config.epochs):
+            epoch_kl, epoch_batches = 0.0, 0
+            for indices in minibatch_indices(len(data), config.batch_size, self._minibatch_rng):
+                index = torch.from_numpy(indices)
+                obs = data.obs[index]  # (B, obs_dim)
+                old_log_prob = data.log_prob[index]  # (B,)
+
+                log_prob = self.policy.log_prob(obs, data.action[index])  # (B,)
+                entropy = self.policy.entropy(obs).mean()
+                loss_policy = clipped_surrogate_loss(
+                    log_prob, old_log_prob, advantage[index], clip_ratio=config.clip_ratio
+                )
+                self._step(
+                    self.policy_optimizer,
+                    self.policy,
+                    loss_policy - config.entropy_coefficient * entropy,
+                )
+                loss_value = value_loss(self.value_reward(obs), data.return_reward[index])
+                self._step(self.value_reward_optimizer, self.value_reward, loss_value)
+                loss_cost_value = value_loss(self.value_cost(obs), data.return_cost[index])
+                self._step(self.value_cost_optimizer, self.value_cost, loss_cost_value)
+
+                with torch.no_grad():
+                    kl = float(approximate_kl(log_prob, old_log_prob).item())
+                totals["policy_loss"] += float(loss_policy.item())
+                totals["value_loss"] += float(loss_value.item())
+                totals["cost_value_loss"] += float(loss_cost_value.item())
+                totals["entropy"] += float(entropy.item())
+                totals["approx_kl"] += kl
+                totals["clip_fraction"] += clip_fraction(
+                    log_prob.detach(), old_log_prob, clip_ratio=config.clip_ratio
+                )
+                steps += 1
+                epoch_kl += kl
+                epoch_batches += 1
+            epochs_done += 1
+            if config.target_kl is not None and epoch_kl / epoch_batches > 1.5 * config.target_kl:
+                break
+        diagnostics = {key: value / steps for key, value in totals.items()}
+        diagnostics["epochs"] = float(epochs_done)
+        return diagnostics
+
+    def _step(
+        self, optimizer: torch.optim.Optimizer, network: torch.nn.Module, loss: torch.Tensor
+    ) -> None:
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(network.parameters(), self.config.max_grad_norm)
+        optimizer.step()
+
+    # -- checkpoints -------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue training identically, as a deep copy
+        (tensors, plain containers and numbers: survives ``torch.load(weights_only=True)``)."""
+        return copy.deepcopy(
+            {
+                "policy": self.policy.state_dict(),
+                "value_reward": self.value_reward.state_dict(),
+                "value_cost": self.value_cost.state_dict(),
+                "policy_optimizer": self.policy_optimizer.state_dict(),
+                "value_reward_optimizer": self.value_reward_optimizer.state_dict(),
+                "value_cost_optimizer": self.value_cost_optimizer.state_dict(),
+                "multiplier": self.multiplier.state_dict(),
+                "collector": self.collector.state_dict(),
+                "counters": {
+                    "env_steps": self.env_steps,
+                    "episodes_done": self.episodes_done,
+                    "updates": self.updates,
+                },
+                "rng": numpy_rng_state(self._rng),
+                "minibatch_rng": numpy_rng_state(self._minibatch_rng),
+            }
+        )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a state from :meth:`state_dict` (same spaces and config)."""
+        self.policy.load_state_dict(state["policy"])
+        self.value_reward.load_state_dict(state["value_reward"])
+        self.value_cost.load_state_dict(state["value_cost"])
+        self.policy_optimizer.load_state_dict(state["policy_optimizer"])
+        self.value_reward_optimizer.load_state_dict(state["value_reward_optimizer"])
+        self.value_cost_optimizer.load_state_dict(state["value_cost_optimizer"])
+        self.multiplier.load_state_dict(state["multiplier"])
+        self.collector.load_state_dict(state["collector"])
+        counters = state["counters"]
+        self.env_steps = int(counters["env_steps"])
+        self.episodes_done = int(counters["episodes_done"])
+        self.updates = int(counters["updates"])
+        set_numpy_rng_state(self._rng, state["rng"])
+        set_numpy_rng_state(self._minibatch_rng, state["minibatch_rng"])
