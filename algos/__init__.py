@@ -46,3 +46,21 @@ register_algorithm(
         "dual solution of the constrained step, infeasible recovery, line search (SPEC 4.5)"
     ),
 )
+register_algorithm(
+    "sac-lag",
+    "algos.sac_lag:SACLagrangian",
+    description=(
+        "SAC-Lagrangian, the common form: SAC plus a separate twin cost critic, actor loss "
+        "alpha log pi - Q_r + lam Q_c, lam by projected ascent on each episode's cost rate (SPEC 4.3)"
+    ),
+    variants={"cost-min": {"cost_aggregation": "min"}},
+)
+register_algorithm(
+    "sac-lag-single",
+    # A second class name only for its Config, whose default critic is "penalised-reward".
+    "algos.sac_lag:SACLagrangianSingle",
+    description=(
+        "SAC-Lagrangian, the study's form: one twin critic on the penalised reward r - lam c, "
+        "the multiplier of sac-lag (the critic of DS-AHP-SAC's no-ds ablation; SPEC 4.3)"
+    ),
+)
