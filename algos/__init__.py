@@ -64,3 +64,12 @@ register_algorithm(
         "the multiplier of sac-lag (the critic of DS-AHP-SAC's no-ds ablation; SPEC 4.3)"
     ),
 )
+register_algorithm(
+    "cvpo",
+    "algos.cvpo:CVPO",
+    description=(
+        "Constrained Variational Policy Optimization: E-step non-parametric weights "
+        "exp((Q_r - lam Q_c) / eta) from the convex dual under a KL bound, M-step weighted "
+        "maximum likelihood with decoupled mean/covariance trust regions (SPEC 4.6)"
+    ),
+)
