@@ -9,6 +9,7 @@ mean +- sample std (ddof = 1; no std for a single seed).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +39,7 @@ class RunScore:
     run: RunRow
     episodes: list[EpisodeRecord]
     metrics: dict[str, float]
+    diagnostics: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
 
 
 @dataclass
@@ -87,18 +89,28 @@ def task_from_dict(values: dict) -> TaskSpec:
     return TaskSpec(**values)
 
 
-def collect(store: ResultsStore, tasks: list[str] | None = None) -> list[LeaderboardRow]:
-    """Every finished run, scored and grouped, in a stable order."""
+def collect(
+    stores: ResultsStore | Sequence[ResultsStore], tasks: list[str] | None = None
+) -> list[LeaderboardRow]:
+    """Every finished run of one or several stores, scored and grouped, in a stable order.
+
+    A run found in several stores (the same key) counts once, from the first.
+    """
+    if isinstance(stores, ResultsStore):
+        stores = [stores]
     rows: dict[GroupKey, LeaderboardRow] = {}
-    for run in store.runs():
-        if tasks is not None and run.key.task not in tasks:
-            continue
-        key = GroupKey(run.key.task, run.key.algorithm, run.key.variant, run.key.config_hash)
-        task = task_from_dict(run.task_spec)
-        episodes = store.episodes(run.run_id)
-        metrics = run_metrics(episodes, task) | evaluation_metrics(store.evals(run.run_id), task)
-        row = rows.setdefault(key, LeaderboardRow(key, task))
-        row.runs.append(RunScore(run, episodes, metrics))
+    seen: set = set()
+    for store in stores:
+        for run in store.runs():
+            if (tasks is not None and run.key.task not in tasks) or run.key in seen:
+                continue
+            seen.add(run.key)
+            key = GroupKey(run.key.task, run.key.algorithm, run.key.variant, run.key.config_hash)
+            task = task_from_dict(run.task_spec)
+            episodes = store.episodes(run.run_id)
+            metrics = run_metrics(episodes, task) | evaluation_metrics(store.evals(run.run_id), task)
+            row = rows.setdefault(key, LeaderboardRow(key, task))
+            row.runs.append(RunScore(run, episodes, metrics, store.diagnostics(run.run_id)))
     return [rows[key] for key in sorted(rows, key=_order)]
 
 

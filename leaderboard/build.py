@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,12 +22,15 @@ class LeaderboardFiles:
 
 
 def build_leaderboard(
-    store: ResultsStore, out_dir: str | Path, tasks: list[str] | None = None
+    stores: ResultsStore | Sequence[ResultsStore],
+    out_dir: str | Path,
+    tasks: list[str] | None = None,
 ) -> LeaderboardFiles:
-    rows = collect(store, tasks)
+    stores = [stores] if isinstance(stores, ResultsStore) else list(stores)
+    rows = collect(stores, tasks)
     if not rows:
         raise SuiteError(
-            f"no finished runs in {store.path}"
+            f"no finished runs in {', '.join(str(store.path) for store in stores)}"
             + (f" for task(s) {', '.join(tasks)}" if tasks else "")
             + "; run `suite run --task nav2d --algo sac` first, or pass --db"
         )
@@ -36,7 +40,7 @@ def build_leaderboard(
     except OSError as error:
         raise SuiteError(f"cannot create the output directory {str(out_dir)!r} ({error}); pass --out") from error
     plots = learning_curves(rows, out_dir)
-    diagnostics = diagnostic_plots(store, rows, out_dir)
+    diagnostics = diagnostic_plots(rows, out_dir)
     text = "# Leaderboard\n\n" + markdown_tables(rows)
     text += "\n" + "\n".join(f"![{path.stem}]({path.name})" for path in plots) + "\n"
     if diagnostics:

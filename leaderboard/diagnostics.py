@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from leaderboard.aggregate import LeaderboardRow, display_names
-from suite.store import ResultsStore
 
 # (family title, regular expression over diagnostic names), in panel order.
 FAMILIES = (
@@ -28,13 +27,11 @@ FAMILIES = (
 )
 
 
-def seed_mean_series(
-    store: ResultsStore, row: LeaderboardRow
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def seed_mean_series(row: LeaderboardRow) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """name -> (episodes 1-based, mean over the seeds that reported it at that episode)."""
     sums: dict[str, dict[int, list[float]]] = {}
     for score in row.runs:
-        for name, points in store.diagnostics(score.run.run_id).items():
+        for name, points in score.diagnostics.items():
             per_episode = sums.setdefault(name, {})
             for episode, value in points:
                 per_episode.setdefault(episode, []).append(value)
@@ -45,7 +42,7 @@ def seed_mean_series(
     return series
 
 
-def diagnostic_plots(store: ResultsStore, rows: list[LeaderboardRow], out_dir: Path) -> list[Path]:
+def diagnostic_plots(rows: list[LeaderboardRow], out_dir: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,7 +51,7 @@ def diagnostic_plots(store: ResultsStore, rows: list[LeaderboardRow], out_dir: P
     names = display_names(rows)
     paths = []
     for row in rows:
-        series = seed_mean_series(store, row)
+        series = seed_mean_series(row)
         panels = [
             (title, sorted(name for name in series if pattern.match(name)))
             for title, pattern in FAMILIES

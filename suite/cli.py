@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from contextlib import ExitStack
 from pathlib import Path
 
 from suite.errors import SuiteError
@@ -82,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--workers", type=int, help="parallel jobs (default: one per core)")
 
     board = commands.add_parser("leaderboard", help="write the leaderboard from the store")
-    board.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
+    board.add_argument("--db", action="append", metavar="PATH",
+                       help=f"results database, repeatable to merge several (default {DEFAULT_DB})")
     board.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
     board.add_argument("--task", help="only these task id(s), comma-separated")
     return parser
@@ -141,10 +143,13 @@ def command_leaderboard(args: argparse.Namespace) -> int:
     from leaderboard.build import build_leaderboard
     from suite.store import ResultsStore
 
-    if not Path(args.db).exists():
-        raise SuiteError(f"no results database at {args.db!r}; run `suite run` first or pass --db")
-    with ResultsStore.open(args.db) as store:
-        files = build_leaderboard(store, args.out, _split(args.task) if args.task else None)
+    paths = args.db or [DEFAULT_DB]
+    for path in paths:
+        if not Path(path).exists():
+            raise SuiteError(f"no results database at {path!r}; run `suite run` first or pass --db")
+    with ExitStack() as stack:
+        stores = [stack.enter_context(ResultsStore.open(path)) for path in paths]
+        files = build_leaderboard(stores, args.out, _split(args.task) if args.task else None)
     print(files.text)
     print(f"wrote {files.markdown}, {files.csv}" + "".join(f", {path}" for path in files.plots))
     return 0

@@ -70,12 +70,22 @@ def test_diagnostics_plot_per_row_with_seed_means(tmp_path):
             add_run(store, seed, [True] * 4, [0] * 4, algorithm="ds-ahp-sac", diagnostics=diagnostics)
         add_run(store, 0, [True] * 4, [0] * 4)  # no diagnostics: no figure
         (row, _) = collect(store)
-        episodes, lam = seed_mean_series(store, row)["lam"]
+        episodes, lam = seed_mean_series(row)["lam"]
         assert episodes.tolist() == [2, 3] and lam.tolist() == pytest.approx([0.2, 0.4])
         files = build_leaderboard(store, tmp_path / "out")
     names = [path.name for path in files.plots]
     assert "diagnostics_nav2d_ds-ahp-sac.png" in names
     assert not any(name.startswith("diagnostics_nav2d_sac") for name in names)
+
+
+def test_several_stores_merge_and_a_run_in_both_counts_once(tmp_path):
+    with ResultsStore.open(tmp_path / "a.db") as first, ResultsStore.open(tmp_path / "b.db") as second:
+        add_run(first, 0, [True] * 4, [0] * 4)
+        add_run(second, 0, [False] * 4, [0] * 4)  # same key as in `first`: ignored
+        add_run(second, 1, [False] * 4, [0] * 4)
+        files = build_leaderboard([first, second], tmp_path / "out")
+    (row,) = csv.DictReader(io.StringIO(files.csv.read_text()))
+    assert row["seeds"] == "0 1" and float(row["sr_mean"]) == pytest.approx(0.5)
 
 
 def test_empty_store_says_what_to_do(tmp_path):
