@@ -11,6 +11,7 @@ SafeNav2DEnv, >= 400 000 world-steps/s for the vector env at N = 256.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from functools import partial
@@ -60,6 +61,7 @@ def main() -> None:
     parser.add_argument("--world-steps", type=int, default=30_000, help="per repeat and row")
     args = parser.parse_args()
 
+    load_before = os.getloadavg()[0]
     rows: list[tuple[str, float, int | None]] = []
     rate = median_rate(partial(single_env_rate, args.env_id, args.world_steps), args.repeats)
     rows.append(("SafeNav2DEnv (unwrapped)", rate, TARGETS["single"]))
@@ -69,7 +71,11 @@ def main() -> None:
         rate = median_rate(partial(vector_env_rate, args.env_id, num_worlds, calls), args.repeats)
         rows.append((f"SafeNav2DVectorEnv N={num_worlds}", rate, TARGETS.get(num_worlds)))
 
-    print(f"{args.env_id}, random actions, median of {args.repeats} repeats")
+    # Other processes on the machine slow every row: the load average tells.
+    print(
+        f"{args.env_id}, random actions, median of {args.repeats} repeats; "
+        f"1-min load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after"
+    )
     print(f"{'env':<30} {'steps/s':>12} {'us/step':>9} {'target':>10}")
     for name, rate, target in rows:
         verdict = "" if target is None else f"{target:>9,} {'ok' if rate >= target else 'MISSED'}"

@@ -1,4 +1,4 @@
-"""The suite's own env checks, beyond ``gymnasium.utils.env_checker.check_env`` (DESIGN, Interfaces).
+"""The suite's own env checks, beyond Gymnasium's ``check_env`` (DESIGN, Interfaces).
 
 ``check_cost_contract`` runs an env with random actions and asserts the cost
 contract every algorithm relies on: ``info["cost"]`` is on every step (never
@@ -29,7 +29,7 @@ def check_cost_contract(
     steps: int,
     info_types: dict[str, type] | None = None,
 ) -> None:
-    """Step ``env`` ``steps`` times with actions from its seeded action space; AssertionError on a breach.
+    """Step ``env`` ``steps`` times with seeded random actions; AssertionError on a breach.
 
     ``info_types`` defaults to ``STEP_INFO_TYPES``; an env without SafeNav2D's
     keys passes ``{"cost": float}``. Episodes that end are reset and continued.

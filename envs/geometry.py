@@ -61,7 +61,7 @@ def ray_directions(headings: np.ndarray | float, offsets: np.ndarray) -> np.ndar
 
 
 def disc_offsets(points: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Vectors from each point to each disc centre ``(..., K, 2)`` and their squared lengths ``(..., K)``."""
+    """Vectors from points to disc centres (..., K, 2), and their squared lengths (..., K)."""
     offsets = centers - (points if points.ndim == 1 else points[..., None, :])  # (..., K, 2)
     # x^2 + y^2 as a product with (1, 1): exact (a product with 1 is), one call fewer.
     return offsets, np.matmul(offsets * offsets, _PAIR_SUM)

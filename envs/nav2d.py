@@ -298,7 +298,7 @@ def _sqrt(value: Worlds) -> Worlds:
 
 
 def _min_over_obstacles(values: np.ndarray) -> Worlds:
-    """Minimum over the last (obstacle) axis; inf with no obstacles. (K,) -> float, (N, K) -> (N,)."""
+    """Minimum over the obstacle axis, inf with none: (K,) -> float, (N, K) -> (N,)."""
     smallest = np.minimum.reduce(values, axis=-1, initial=math.inf)
     return float(smallest) if values.ndim == 1 else smallest
 
@@ -681,7 +681,8 @@ def _action_pair(action: Any) -> tuple[float, float]:
             values = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as error:
             raise InvalidActionError(
-                f"action {action!r} is not numeric: pass a (2,) float array (speed, turn) in [-1, 1]"
+                f"action {action!r} is not numeric: pass a (2,) float array (speed, turn) "
+                f"in [-1, 1]"
             ) from error
         if values.shape != (2,):
             raise InvalidActionError(
@@ -806,7 +807,7 @@ class SafeNav2DEnv(gym.Env):
 def render_rgb(
     layout: Layout, x: float, y: float, heading: float, params: SafeNav2DParams, size: int = 256
 ) -> np.ndarray:
-    """(size, size, 3) uint8 top view: goal disc green, obstacles grey, vehicle blue, heading dark."""
+    """(size, size, 3) uint8 top view: goal green, obstacles grey, vehicle blue, heading dark."""
     scale = size / params.world_size
     centres = (np.arange(size) + 0.5) / scale  # pixel centres in metres
     world_x = centres[None, :]  # (1, size): columns go right
@@ -943,8 +944,9 @@ class SafeNav2DVectorEnv(VectorEnv):
         }
         infos: dict[str, np.ndarray] = {}
         if not done.any():
+            everywhere = np.ones(self.num_envs, dtype=bool)
             for key, values in step_values.items():
-                infos[key], infos[f"_{key}"] = values, np.ones(self.num_envs, dtype=bool)
+                infos[key], infos[f"_{key}"] = values, everywhere.copy()
         else:
             live = ~done
             rows = np.flatnonzero(done)

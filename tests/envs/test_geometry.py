@@ -41,7 +41,7 @@ def one_ray(point, angle, centers, radii, world=WORLD, max_range=RANGE) -> float
 
 
 def first_root(point, angle, center, radius) -> float | None:
-    """Smallest t >= 0 with |p + t u - c| = r, from the expanded polynomial (an independent route)."""
+    """Smallest t >= 0 with |p + t u - c| = r, from the expanded polynomial (independent route)."""
     px, py = point
     cx, cy = center
     ux, uy = math.cos(angle), math.sin(angle)

@@ -1,4 +1,4 @@
-"""SafeNav2D and SafeNav2D-Hard (SPEC 2.1, 2.2): hand-computed steps, the API contracts, the vector env."""
+"""SafeNav2D and SafeNav2D-Hard (SPEC 2.1, 2.2): hand-computed steps, API contracts, vector env."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def env_at(discs, pose, **overrides) -> tuple[SafeNav2DEnv, np.ndarray]:
 
 
 def first_root(point, angle, center, radius):
-    """Smallest t >= 0 on the ray meeting the circle, from the expanded quadratic (independent route)."""
+    """Smallest t >= 0 on the ray meeting the circle, from the expanded quadratic (independent)."""
     ux, uy = math.cos(angle), math.sin(angle)
     dx, dy = point[0] - center[0], point[1] - center[1]
     roots = np.roots([1.0, 2 * (ux * dx + uy * dy), dx * dx + dy * dy - radius * radius])
@@ -554,3 +554,19 @@ def test_vector_env_seeding_and_options():
     assert np.array_equal(first, again)
     with pytest.raises(ConfigError, match="2 worlds"):
         vector.reset(seed=[1, 2, 3])
+
+
+def test_vector_env_when_every_world_ends_on_the_same_step():
+    # As SyncVectorEnv: the step keys are left out when no world has them.
+    ours = SafeNav2DVectorEnv(2, max_episode_steps=3)
+    reference = gym.vector.SyncVectorEnv([lambda: SafeNav2DEnv(max_episode_steps=3)] * 2)
+    ours.reset(seed=1)
+    reference.reset(seed=1)
+    stop = np.tile(STOP, (2, 1))
+    for _ in range(3):
+        result, expected = ours.step(stop), reference.step(stop)
+        for mine, theirs in zip(result[:4], expected[:4]):
+            assert np.array_equal(mine, theirs)
+        assert_vector_infos_equal(result[4], expected[4])
+    assert result[3].all() and "cost" not in result[4]
+    assert result[4]["final_info"][0]["cost"] == expected[4]["final_info"][0]["cost"]
