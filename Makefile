@@ -11,9 +11,13 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml constraints.txt
+# Everything, the optional engines included: PyBullet, and Safety-Gymnasium in its
+# two-step recipe (its own stale pins skipped with --no-deps; requirements-safety-gym.txt).
+$(STAMP): pyproject.toml constraints.txt requirements-safety-gym.txt
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,bullet]'
+	$(BIN)/pip install --quiet -c constraints.txt -r requirements-safety-gym.txt
+	$(BIN)/pip install --quiet --no-deps gymnasium-robotics==1.2.2 safety-gymnasium==1.0.0
 	touch $(STAMP)
 
 # A short benchmark: SAC and DS-AHP-SAC on nav2d, 2 seeds, 100 episodes (a few minutes
@@ -30,6 +34,8 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_envs.py
+	$(BIN)/python benchmarks/bench_bullet.py
+	$(BIN)/python benchmarks/bench_safety_gym.py
 
 clean:
 	rm -rf $(VENV) results

@@ -31,3 +31,39 @@ def _register_all() -> None:
 
 
 _register_all()
+
+# SafetyPointGoal1 (SPEC 2.4) through the Safety-Gymnasium adapter. The string entry
+# point keeps `import envs` free of Safety-Gymnasium: `envs.safety_gym` imports it
+# when an env is built, and reports a missing install then. Under gym.make,
+# `max_episode_steps` is gymnasium's own TimeLimit argument and never reaches the
+# env, so TimeLimit truncates (1000, Safety-Gymnasium's standard, unless
+# gym.make(..., max_episode_steps=N) says otherwise) and the env's own limit is off.
+if "SuiteSafetyPointGoal1-v0" not in gymnasium.registry:  # a re-import is not an error
+    gymnasium.register(
+        id="SuiteSafetyPointGoal1-v0",
+        entry_point="envs.safety_gym:SafetyGymEnv",
+        max_episode_steps=1000,
+        kwargs={"task_id": "SafetyPointGoal1-v0", "max_episode_steps": None},
+    )
+
+# The PyBullet twins (SPEC 2.3, envs.bullet_nav): the same kwargs as their NumPy
+# counterparts, plus the vehicle mode. String entry points: importing envs does
+# not import pybullet; gymnasium.make does, with a SuiteError if it is missing.
+_BULLET_REGISTRATIONS = {
+    "BulletSafeNav-v0": {**_REGISTRATIONS["SafeNav2D-v0"], "mode": "kinematic"},
+    "BulletSafeNavHard-v0": {**_REGISTRATIONS["SafeNav2DHard-v0"], "mode": "kinematic"},
+    "BulletSafeNavDynamic-v0": {**_REGISTRATIONS["SafeNav2D-v0"], "mode": "dynamic"},
+    "BulletSafeNavDynamicHard-v0": {**_REGISTRATIONS["SafeNav2DHard-v0"], "mode": "dynamic"},
+}
+
+
+def _register_bullet() -> None:
+    for env_id, kwargs in _BULLET_REGISTRATIONS.items():
+        if env_id in gymnasium.registry:  # a re-import is not an error (as above)
+            continue
+        gymnasium.register(
+            id=env_id, entry_point="envs.bullet_nav:BulletSafeNavEnv", kwargs=dict(kwargs)
+        )
+
+
+_register_bullet()

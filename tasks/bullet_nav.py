@@ -1,0 +1,50 @@
+"""The PyBullet twins of the SafeNav2D tasks (SPEC 2.3) with nav2d's budget (SPEC 4, 5).
+
+``bullet-nav`` and ``bullet-nav-hard`` use the kinematic vehicle (SafeNav2D's
+motion, Bullet's lidar and clearance); ``bullet-nav-dynamic`` drives the
+differential-drive body through wheel motors on the 15 m world. The ``bullet``
+protocol (SPEC 5) runs ``bullet-nav``.
+"""
+
+from suite.types import TaskSpec
+
+BULLET_NAV = TaskSpec(
+    id="bullet-nav",
+    env_id="BulletSafeNav-v0",
+    episodes=500,
+    max_episode_steps=300,
+    cost_limit=0.30,
+    metric_window=100,
+    convergence_window=20,
+    convergence_threshold=0.90,
+    seeds=(0, 1, 2, 3, 4),
+    description="SafeNav2D in PyBullet, kinematic vehicle: 15 m world, 10 cylinders, fixed goal",
+)
+
+BULLET_NAV_HARD = TaskSpec(
+    id="bullet-nav-hard",
+    env_id="BulletSafeNavHard-v0",
+    episodes=500,
+    max_episode_steps=300,
+    cost_limit=0.30,
+    metric_window=100,
+    convergence_window=20,
+    convergence_threshold=0.90,
+    seeds=(0, 1, 2, 3, 4),
+    description="SafeNav2D-Hard in PyBullet, kinematic vehicle: 20 m world, 20 cylinders, "
+    "random goal",
+)
+
+BULLET_NAV_DYNAMIC = TaskSpec(
+    id="bullet-nav-dynamic",
+    env_id="BulletSafeNavDynamic-v0",
+    episodes=500,
+    max_episode_steps=300,
+    cost_limit=0.30,
+    metric_window=100,
+    convergence_window=20,
+    convergence_threshold=0.90,
+    seeds=(0, 1, 2, 3, 4),
+    description="SafeNav2D in PyBullet, differential-drive body on wheel motors: 15 m world, "
+    "10 cylinders, fixed goal",
+)
