@@ -75,7 +75,7 @@ DEFAULT_TASK_ID = "SafetyPointGoal1-v0"
 STANDARD_EPISODE_STEPS = 1000  # Safety-Gymnasium's own episode length for the navigation tasks
 
 INSTALL_HINT = (
-    "install the Safety-Gymnasium extra with `make setup-safety-gym`, or by hand: "
+    "`make setup` installs Safety-Gymnasium with the rest; by hand: "
     "`.venv/bin/pip install -c constraints.txt -r requirements-safety-gym.txt` then "
     "`.venv/bin/pip install --no-deps gymnasium-robotics==1.2.2 safety-gymnasium==1.0.0` "
     "(see requirements-safety-gym.txt for why --no-deps)"
