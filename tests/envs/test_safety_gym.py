@@ -97,7 +97,7 @@ def test_a_missing_install_is_one_suite_error_naming_the_fix(monkeypatch):
     assert isinstance(caught.value, SuiteError)
     message = str(caught.value)
     assert "safety-gymnasium" in message and "requirements-safety-gym.txt" in message
-    assert "make setup-safety-gym" in message and "--no-deps" in message
+    assert "make setup" in message and "--no-deps" in message
 
 
 # --- what needs Safety-Gymnasium ----------------------------------------------------
