@@ -50,7 +50,7 @@ def run_jobs(
             f"{len(summary.skipped)} run(s) already in {store.path} are done; not running them again"
         )
     for item, _ in pending.values():
-        progress.add(item.job, item.task.episodes)
+        progress.add(item.job, item.task.episodes, has_success=item.task.has_success)
     for job, result in executor.run(list(pending), progress.episode):
         item, run_id = pending[job]
         if isinstance(result, BaseException):

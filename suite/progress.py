@@ -32,7 +32,7 @@ class RunProgress:
             TextColumn("{task.description}"),
             BarColumn(bar_width=16),
             MofNCompleteColumn(),
-            TextColumn("SR {task.fields[sr]:.2f} VR {task.fields[vr]:.3f}"),
+            TextColumn("{task.fields[recent]}"),
             TextColumn("{task.fields[rate]:>6,.0f} st/s"),
             TimeElapsedColumn(),
             TimeRemainingColumn(),
@@ -42,6 +42,7 @@ class RunProgress:
         self._ids: dict[Job, TaskID] = {}
         self._recent: dict[Job, deque[tuple[bool, float]]] = {}
         self._totals: dict[Job, int] = {}
+        self._has_success: dict[Job, bool] = {}
 
     def __enter__(self) -> Self:
         self._progress.__enter__()
@@ -50,25 +51,32 @@ class RunProgress:
     def __exit__(self, *exc: object) -> None:
         self._progress.__exit__(*exc)
 
-    def add(self, job: Job, episodes: int) -> None:
-        self._ids[job] = self._progress.add_task(job.label, total=episodes, sr=0.0, vr=0.0, rate=0.0)
+    def add(self, job: Job, episodes: int, *, has_success: bool = True) -> None:
+        """``has_success`` False (no goal): show recent return and cost rate, not SR / VR."""
+        self._ids[job] = self._progress.add_task(job.label, total=episodes, recent="", rate=0.0)
         self._recent[job] = deque(maxlen=RECENT_EPISODES)
         self._totals[job] = episodes
+        self._has_success[job] = has_success
 
     def episode(self, job: Job, record: EpisodeRecord, rate: float) -> None:
         recent = self._recent[job]
-        recent.append((record.success, record.violation_steps / max(record.length, 1)))
+        length = max(record.length, 1)
+        if self._has_success[job]:
+            recent.append((float(record.success), record.violation_steps / length))
+            template = "SR {:.2f} VR {:.3f}"
+        else:
+            recent.append((record.episode_return, record.episode_cost / length))
+            template = "return {:.1f} cost rate {:.3f}"
         done, total = record.episode + 1, self._totals[job]
-        success_rate = sum(success for success, _ in recent) / len(recent)
-        violation_rate = sum(violation for _, violation in recent) / len(recent)
-        self._progress.update(
-            self._ids[job], completed=done, sr=success_rate, vr=violation_rate, rate=rate
+        shown = template.format(
+            sum(first for first, _ in recent) / len(recent),
+            sum(second for _, second in recent) / len(recent),
         )
+        self._progress.update(self._ids[job], completed=done, recent=shown, rate=rate)
         if not self.console.is_terminal and done % max(1, total // PLAIN_LINES) == 0:
             # No live display into a log file or a pipe: a plain line every tenth instead.
             self.console.print(
-                f"{job.label}: {done}/{total} episodes, recent SR {success_rate:.2f} "
-                f"VR {violation_rate:.3f}, {rate:,.0f} steps/s"
+                f"{job.label}: {done}/{total} episodes, recent {shown}, {rate:,.0f} steps/s"
             )
 
     def message(self, text: str) -> None:
