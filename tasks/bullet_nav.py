@@ -6,45 +6,30 @@ differential-drive body through wheel motors on the 15 m world. The ``bullet``
 protocol (SPEC 5) runs ``bullet-nav``.
 """
 
-from suite.types import TaskSpec
+from dataclasses import replace
 
-BULLET_NAV = TaskSpec(
+from tasks.nav2d import NAV2D, NAV2D_HARD
+
+# The NumPy tasks' budget, windows and seeds, so the two worlds are scored alike.
+BULLET_NAV = replace(
+    NAV2D,
     id="bullet-nav",
     env_id="BulletSafeNav-v0",
-    episodes=500,
-    max_episode_steps=300,
-    cost_limit=0.30,
-    metric_window=100,
-    convergence_window=20,
-    convergence_threshold=0.90,
-    seeds=(0, 1, 2, 3, 4),
     description="SafeNav2D in PyBullet, kinematic vehicle: 15 m world, 10 cylinders, fixed goal",
 )
 
-BULLET_NAV_HARD = TaskSpec(
+BULLET_NAV_HARD = replace(
+    NAV2D_HARD,
     id="bullet-nav-hard",
     env_id="BulletSafeNavHard-v0",
-    episodes=500,
-    max_episode_steps=300,
-    cost_limit=0.30,
-    metric_window=100,
-    convergence_window=20,
-    convergence_threshold=0.90,
-    seeds=(0, 1, 2, 3, 4),
     description="SafeNav2D-Hard in PyBullet, kinematic vehicle: 20 m world, 20 cylinders, "
     "random goal",
 )
 
-BULLET_NAV_DYNAMIC = TaskSpec(
+BULLET_NAV_DYNAMIC = replace(
+    NAV2D,
     id="bullet-nav-dynamic",
     env_id="BulletSafeNavDynamic-v0",
-    episodes=500,
-    max_episode_steps=300,
-    cost_limit=0.30,
-    metric_window=100,
-    convergence_window=20,
-    convergence_threshold=0.90,
-    seeds=(0, 1, 2, 3, 4),
     description="SafeNav2D in PyBullet, differential-drive body on wheel motors: 15 m world, "
     "10 cylinders, fixed goal",
 )
