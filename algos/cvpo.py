@@ -131,11 +131,9 @@ from algos.common.networks import (
 )
 from algos.common.seeding import (
     derive_seed,
-    numpy_rng_state,
-    set_numpy_rng_state,
-    set_torch_generator_state,
+    load_streams_state,
+    streams_state,
     torch_generator,
-    torch_generator_state,
     torch_seeded,
 )
 from algos.sac import bellman_target, critic_loss
@@ -863,10 +861,12 @@ class CVPO:
                     "gradient_updates": self.gradient_updates,
                     "pending_updates": self._pending_updates,
                 },
-                "rng": numpy_rng_state(self._rng),
-                "sample_rng": numpy_rng_state(self._sample_rng),
-                "act_generator": torch_generator_state(self._act_generator),
-                "update_generator": torch_generator_state(self._update_generator),
+                **streams_state(
+                    rng=self._rng,
+                    sample_rng=self._sample_rng,
+                    act_generator=self._act_generator,
+                    update_generator=self._update_generator,
+                ),
             }
         )
 
@@ -892,10 +892,13 @@ class CVPO:
         self.episodes_done = int(counters["episodes_done"])
         self.gradient_updates = int(counters["gradient_updates"])
         self._pending_updates = int(counters["pending_updates"])
-        set_numpy_rng_state(self._rng, state["rng"])
-        set_numpy_rng_state(self._sample_rng, state["sample_rng"])
-        set_torch_generator_state(self._act_generator, state["act_generator"])
-        set_torch_generator_state(self._update_generator, state["update_generator"])
+        load_streams_state(
+            state,
+            rng=self._rng,
+            sample_rng=self._sample_rng,
+            act_generator=self._act_generator,
+            update_generator=self._update_generator,
+        )
 
 
 class KLMultipliers(NamedTuple):

@@ -84,11 +84,9 @@ from algos.common.schedules import (
 from algos.common.schedules import progress as training_progress
 from algos.common.seeding import (
     derive_seed,
-    numpy_rng_state,
-    set_numpy_rng_state,
-    set_torch_generator_state,
+    load_streams_state,
+    streams_state,
     torch_generator,
-    torch_generator_state,
     torch_seeded,
 )
 from algos.common.tiered_replay import (
@@ -706,10 +704,12 @@ class DSAHPSAC:
                 "gradient_updates": self.gradient_updates,
                 "pending_updates": self._pending_updates,
             },
-            "rng": numpy_rng_state(self._rng),
-            "sample_rng": numpy_rng_state(self._sample_rng),
-            "act_generator": torch_generator_state(self._act_generator),
-            "update_generator": torch_generator_state(self._update_generator),
+            **streams_state(
+                rng=self._rng,
+                sample_rng=self._sample_rng,
+                act_generator=self._act_generator,
+                update_generator=self._update_generator,
+            ),
         }
         if self.safe_critic is not None:
             state["safe_critic"] = self.safe_critic.state_dict()
@@ -737,7 +737,10 @@ class DSAHPSAC:
         self.episodes_done = int(counters["episodes_done"])
         self.gradient_updates = int(counters["gradient_updates"])
         self._pending_updates = int(counters["pending_updates"])
-        set_numpy_rng_state(self._rng, state["rng"])
-        set_numpy_rng_state(self._sample_rng, state["sample_rng"])
-        set_torch_generator_state(self._act_generator, state["act_generator"])
-        set_torch_generator_state(self._update_generator, state["update_generator"])
+        load_streams_state(
+            state,
+            rng=self._rng,
+            sample_rng=self._sample_rng,
+            act_generator=self._act_generator,
+            update_generator=self._update_generator,
+        )

@@ -81,11 +81,9 @@ from algos.common.networks import (
 )
 from algos.common.seeding import (
     derive_seed,
-    numpy_rng_state,
-    set_numpy_rng_state,
-    set_torch_generator_state,
+    load_streams_state,
+    streams_state,
     torch_generator,
-    torch_generator_state,
     torch_seeded,
 )
 from algos.ds_ahp_sac import (
@@ -573,10 +571,12 @@ class SACLagrangian:
                 "pending_updates": self._pending_updates,
                 "average_cost": self.average_cost,
             },
-            "rng": numpy_rng_state(self._rng),
-            "sample_rng": numpy_rng_state(self._sample_rng),
-            "act_generator": torch_generator_state(self._act_generator),
-            "update_generator": torch_generator_state(self._update_generator),
+            **streams_state(
+                rng=self._rng,
+                sample_rng=self._sample_rng,
+                act_generator=self._act_generator,
+                update_generator=self._update_generator,
+            ),
         }
         if self.cost_critic is not None:
             state["cost_critic"] = self.cost_critic.state_dict()
@@ -605,10 +605,13 @@ class SACLagrangian:
         self._pending_updates = int(counters["pending_updates"])
         average_cost = counters["average_cost"]
         self.average_cost = None if average_cost is None else float(average_cost)
-        set_numpy_rng_state(self._rng, state["rng"])
-        set_numpy_rng_state(self._sample_rng, state["sample_rng"])
-        set_torch_generator_state(self._act_generator, state["act_generator"])
-        set_torch_generator_state(self._update_generator, state["update_generator"])
+        load_streams_state(
+            state,
+            rng=self._rng,
+            sample_rng=self._sample_rng,
+            act_generator=self._act_generator,
+            update_generator=self._update_generator,
+        )
 
 
 class SACLagrangianSingle(SACLagrangian):

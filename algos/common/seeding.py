@@ -76,3 +76,35 @@ def torch_generator_state(generator: torch.Generator) -> torch.Tensor:
 def set_torch_generator_state(generator: torch.Generator, state: torch.Tensor) -> None:
     """Restore a state taken by :func:`torch_generator_state`, in place."""
     generator.set_state(state.clone())
+
+
+def streams_state(
+    *,
+    rng: np.random.Generator,
+    sample_rng: np.random.Generator,
+    act_generator: torch.Generator,
+    update_generator: torch.Generator,
+) -> dict[str, Any]:
+    """The four random streams of an off-policy algorithm (SAC family, CVPO), for a
+    checkpoint: the run's rng, replay sampling, action noise and update noise."""
+    return {
+        "rng": numpy_rng_state(rng),
+        "sample_rng": numpy_rng_state(sample_rng),
+        "act_generator": torch_generator_state(act_generator),
+        "update_generator": torch_generator_state(update_generator),
+    }
+
+
+def load_streams_state(
+    state: dict[str, Any],
+    *,
+    rng: np.random.Generator,
+    sample_rng: np.random.Generator,
+    act_generator: torch.Generator,
+    update_generator: torch.Generator,
+) -> None:
+    """Restore what :func:`streams_state` saved (``state`` may hold other keys too)."""
+    set_numpy_rng_state(rng, state["rng"])
+    set_numpy_rng_state(sample_rng, state["sample_rng"])
+    set_torch_generator_state(act_generator, state["act_generator"])
+    set_torch_generator_state(update_generator, state["update_generator"])
