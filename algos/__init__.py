@@ -5,6 +5,20 @@ Entry points are strings, so listing algorithms does not import torch.
 
 from suite.registry import register_algorithm
 
+# Pairwise judgements A_u1 (rows and columns tiers A, B, C, D), reciprocal by construction.
+MATRIX_MILD = (
+    (1.0, 2.0, 1 / 3, 1 / 4),
+    (1 / 2, 1.0, 1 / 4, 1 / 5),
+    (3.0, 4.0, 1.0, 1 / 2),
+    (4.0, 5.0, 2.0, 1.0),
+)
+MATRIX_STRONG = (
+    (1.0, 2.0, 1 / 3, 1 / 9),
+    (1 / 2, 1.0, 1 / 5, 1 / 9),
+    (3.0, 5.0, 1.0, 1 / 6),
+    (9.0, 9.0, 6.0, 1.0),
+)
+
 register_algorithm(
     "random",
     "algos.random_policy:RandomPolicy",
@@ -27,6 +41,12 @@ register_algorithm(
         "no-ds": {"critic": "single-stream-lagrangian"},
         "no-ahp": {"replay_weighting": "uniform-tiers"},
         "static-ahp": {"static_criteria": True},
+        # The `lambda` protocol (SPEC 5): lambda_max swept; 0.7 is the default.
+        **{f"lam-max-{value}": {"lam_max": value} for value in (0.3, 0.5, 0.9)},
+        # The `matrix` protocol (SPEC 5) [ours]: two more A_u1 with SPEC's ordering
+        # D > C > A > B, one milder, one stronger (CR 0.018 and 0.058; see tests/algos/test_ahp.py).
+        "matrix-mild": {"comparison_matrix": MATRIX_MILD},
+        "matrix-strong": {"comparison_matrix": MATRIX_STRONG},
     },
 )
 register_algorithm(

@@ -17,7 +17,7 @@ from concurrent import futures
 from typing import Protocol
 
 from suite.errors import SuiteError
-from suite.runner import Job, JobResult, execute
+from suite.runner import Job, JobResult, RunOptions, execute
 from suite.types import EpisodeRecord
 
 # (job, the episode just finished, env steps per second of the job so far)
@@ -51,11 +51,12 @@ def default_workers() -> int:
 class LocalExecutor:
     """Jobs in a pool of spawned processes, one job per core by default."""
 
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(self, workers: int | None = None, options: RunOptions | None = None) -> None:
         workers = default_workers() if workers is None else workers
         if workers < 1:
             raise SuiteError(f"--workers must be at least 1, got {workers}")
         self.workers = workers
+        self.options = options or RunOptions()
 
     def run(
         self, jobs: list[Job], on_episode: EpisodeProgress
@@ -65,19 +66,16 @@ class LocalExecutor:
         else:
             yield from self._run_pool(jobs, on_episode)
 
-    @staticmethod
     def _run_inline(
-        jobs: list[Job], on_episode: EpisodeProgress
+        self, jobs: list[Job], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]:
         for job in jobs:
             try:
-                result: JobResult | BaseException = execute(
-                    job, lambda record, _diagnostics, rate, job=job: on_episode(job, record, rate)
+                result: JobResult | BaseException = run_job(
+                    job, self.options, lambda record, rate, job=job: on_episode(job, record, rate)
                 )
-            except SuiteError as error:
+            except (SuiteError, JobFailed) as error:
                 result = error
-            except Exception as error:  # noqa: BLE001  (a bug in an algorithm: record it, run the rest)
-                result = JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc())
             yield job, result
 
     def _run_pool(
@@ -90,7 +88,7 @@ class LocalExecutor:
                 max_workers=min(self.workers, len(jobs)), mp_context=context
             )
             try:
-                pending = {pool.submit(_pool_worker, job, events): job for job in jobs}
+                pending = {pool.submit(_pool_worker, job, self.options, events): job for job in jobs}
                 while pending:
                     done, _ = futures.wait(pending, timeout=0.2, return_when=futures.FIRST_COMPLETED)
                     _drain(events, on_episode)
@@ -110,13 +108,22 @@ class LocalExecutor:
             pool.shutdown(wait=True)
 
 
-def _pool_worker(job: Job, events: queue.Queue) -> JobResult:
+def run_job(
+    job: Job, options: RunOptions, emit: Callable[[EpisodeRecord, float], None]
+) -> JobResult:
+    """The job function every executor runs: :func:`suite.runner.execute`, with a bug
+    in an algorithm turned into :class:`JobFailed` carrying the worker's traceback
+    (a :class:`SuiteError` is a user error and passes as it is)."""
     try:
-        return execute(job, lambda record, _diagnostics, rate: events.put((job, record, rate)))
+        return execute(job, lambda record, _diagnostics, rate: emit(record, rate), options)
     except SuiteError:
         raise
     except Exception as error:  # noqa: BLE001  (carried to the driver with its traceback)
         raise JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc()) from None
+
+
+def _pool_worker(job: Job, options: RunOptions, events: queue.Queue) -> JobResult:
+    return run_job(job, options, lambda record, rate: events.put((job, record, rate)))
 
 
 def _drain(events: queue.Queue, on_episode: EpisodeProgress) -> None:

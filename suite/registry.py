@@ -96,10 +96,16 @@ def _suggestion(name: str, known: list[str]) -> str:
 
 TASKS: Registry[TaskSpec] = Registry("task", "tasks")
 ALGORITHMS: Registry[AlgorithmEntry] = Registry("algorithm", "algos")
+# Named grids (tasks.protocols.ProtocolSpec), registered by the `tasks` package.
+PROTOCOLS: Registry[Any] = Registry("protocol", "tasks")
 
 
 def register_task(task: TaskSpec) -> None:
     TASKS.register(task.id, task)
+
+
+def register_protocol(protocol: Any) -> None:
+    PROTOCOLS.register(protocol.id, protocol)
 
 
 def register_algorithm(

@@ -7,9 +7,11 @@ transition and a record.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -30,6 +32,19 @@ class TrainResult:
     wall_seconds: float = 0.0
 
 
+@dataclass
+class TrainState:
+    """Where a run stands between two episodes: what a checkpoint holds besides the
+    algorithm's own ``state_dict``. ``env_rng`` is the env generator's state before
+    the next episode's reset, so a resumed run draws the same layouts."""
+
+    result: TrainResult
+    env_rng: dict[str, Any]
+
+
+CheckpointCallback = Callable[[TrainState], None]
+
+
 def train(
     env: gym.Env,
     algorithm: Algorithm,
@@ -38,30 +53,65 @@ def train(
     seed: int,
     max_episode_steps: int | None = None,
     on_episode: EpisodeCallback | None = None,
+    checkpoint_every: int = 0,
+    on_checkpoint: CheckpointCallback | None = None,
+    resume: TrainState | None = None,
 ) -> TrainResult:
     """Train ``algorithm`` on ``env`` for ``episodes`` episodes.
 
     The env is seeded once, at the first reset; later resets draw their layouts
     from its own generator. ``max_episode_steps`` truncates episodes for envs
     that do not (the suite's own envs truncate themselves).
+
+    Every ``checkpoint_every`` episodes (0: never) ``on_checkpoint`` gets the
+    state to save with the algorithm's. ``resume`` continues from such a state,
+    the algorithm already restored: on CPU the result is the one an
+    uninterrupted run reaches.
     """
-    result = TrainResult()
     start = time.perf_counter()
-    obs, _ = env.reset(seed=seed)
-    for episode in range(episodes):
+    if resume is None:
+        result = TrainResult()
+        obs, _ = env.reset(seed=seed)
+    else:
+        result = copy.deepcopy(resume.result)
+        env.reset(seed=seed)  # builds the env as the first reset did; its layout is discarded
+        set_env_rng_state(env, resume.env_rng)
+        obs, _ = env.reset()
+    prior_seconds, prior_steps = result.wall_seconds, result.total_steps
+    for episode in range(len(result.episodes), episodes):
         record, diagnostics, obs = _run_episode(
             env, algorithm, obs, episode, result.total_steps, max_episode_steps, learn=True
         )
         result.total_steps = record.total_steps
         result.episodes.append(record)
         result.diagnostics.append(diagnostics)
+        elapsed = time.perf_counter() - start
+        result.wall_seconds = prior_seconds + elapsed
         if on_episode is not None:
-            elapsed = time.perf_counter() - start
-            on_episode(record, diagnostics, result.total_steps / max(elapsed, 1e-9))
+            on_episode(record, diagnostics, (result.total_steps - prior_steps) / max(elapsed, 1e-9))
         if episode + 1 < episodes:
+            if checkpoint_every and on_checkpoint and (episode + 1) % checkpoint_every == 0:
+                on_checkpoint(TrainState(copy.deepcopy(result), env_rng_state(env)))
             obs, _ = env.reset()
-    result.wall_seconds = time.perf_counter() - start
+    result.wall_seconds = prior_seconds + time.perf_counter() - start
     return result
+
+
+def env_rng_state(env: gym.Env) -> dict[str, Any]:
+    """The env's generator state; an env whose resets draw from more than
+    ``np_random`` provides ``get_rng_state`` / ``set_rng_state`` itself."""
+    unwrapped = env.unwrapped
+    if hasattr(unwrapped, "get_rng_state"):
+        return unwrapped.get_rng_state()
+    return copy.deepcopy(unwrapped.np_random.bit_generator.state)
+
+
+def set_env_rng_state(env: gym.Env, state: dict[str, Any]) -> None:
+    unwrapped = env.unwrapped
+    if hasattr(unwrapped, "set_rng_state"):
+        unwrapped.set_rng_state(state)
+    else:
+        unwrapped.np_random.bit_generator.state = state
 
 
 def evaluate(

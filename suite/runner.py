@@ -19,7 +19,7 @@ import gymnasium as gym
 from suite.config import build_config, config_hash, config_to_dict
 from suite.errors import ConfigError
 from suite.registry import ALGORITHMS, DEFAULT_VARIANT, TASKS
-from suite.rollout import EpisodeCallback, evaluate, train
+from suite.rollout import EpisodeCallback, TrainState, evaluate, train
 from suite.seeding import run_seeds
 from suite.store import RunKey
 from suite.types import EpisodeRecord, TaskSpec
@@ -85,15 +85,39 @@ def make_env(task: TaskSpec) -> gym.Env:
     return gym.make(task.env_id, **dict(task.env_kwargs))
 
 
-def execute(job: Job, on_episode: EpisodeCallback | None = None) -> JobResult:
-    """Run one job to completion in this process and return its records."""
+@dataclass(frozen=True)
+class RunOptions:
+    """How a job is executed; never part of what it computes (nor of its run key)."""
+
+    checkpoint_dir: str | None = None  # where long runs save themselves; None: nowhere
+    checkpoint_every: int = 0  # episodes between checkpoints; 0: never
+    code_version: str = ""  # a checkpoint of another version is not resumed
+
+
+def execute(
+    job: Job, on_episode: EpisodeCallback | None = None, options: RunOptions = RunOptions()
+) -> JobResult:
+    """Run one job to completion in this process and return its records.
+
+    With ``options.checkpoint_dir`` the run saves itself every
+    ``options.checkpoint_every`` episodes and, started again, resumes from its
+    last checkpoint to the result it would have reached uninterrupted.
+    """
     import torch
+
+    from suite.checkpoints import CheckpointDir
 
     # One thread per job: jobs run in parallel across cores, and CPU runs with
     # the same seed are bit-identical.
     torch.set_num_threads(1)
     resolved = resolve(job)
     seeds = run_seeds(job.seed)
+    checkpoints = (
+        CheckpointDir(options.checkpoint_dir)
+        if options.checkpoint_dir and options.checkpoint_every > 0
+        else None
+    )
+    resume = checkpoints.load(resolved.key, options.code_version) if checkpoints else None
     env = make_env(resolved.task)
     try:
         algorithm = resolved.algorithm_class(
@@ -103,6 +127,13 @@ def execute(job: Job, on_episode: EpisodeCallback | None = None) -> JobResult:
             config=resolved.config,
             rng=seeds.algorithm,
         )
+        if resume is not None:
+            algorithm.load_state_dict(resume.algorithm_state)
+
+        def save(state: TrainState) -> None:
+            assert checkpoints is not None
+            checkpoints.save(resolved.key, options.code_version, algorithm.state_dict(), state)
+
         result = train(
             env,
             algorithm,
@@ -110,6 +141,9 @@ def execute(job: Job, on_episode: EpisodeCallback | None = None) -> JobResult:
             seed=seeds.env,
             max_episode_steps=resolved.task.max_episode_steps,
             on_episode=on_episode,
+            checkpoint_every=options.checkpoint_every if checkpoints else 0,
+            on_checkpoint=save,
+            resume=None if resume is None else resume.train_state,
         )
     finally:
         env.close()

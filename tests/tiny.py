@@ -1,0 +1,16 @@
+"""Tiny settings of every learner, shared by the tests that run them all."""
+
+# Tiny settings so each run learns within one 300-step episode.
+OFF_POLICY = (("warmup_steps", 64), ("batch_size", 32), ("actor_hidden", (16,)),
+              ("critic_hidden", (16,)))
+TINY = {
+    "sac": OFF_POLICY,
+    "ds-ahp-sac": OFF_POLICY + (("weight_interval", 5),),
+    "sac-lag": OFF_POLICY,
+    "sac-lag-single": OFF_POLICY,
+    "cvpo": OFF_POLICY + (("action_samples", 4), ("next_action_samples", 2)),
+    "ppo-lag": (("rollout_length", 128), ("batch_size", 32), ("epochs", 2),
+                ("actor_hidden", (16,)), ("value_hidden", (16,))),
+    "cpo": (("rollout_length", 128), ("batch_size", 32), ("actor_hidden", (16,)),
+            ("value_hidden", (16,))),
+}
