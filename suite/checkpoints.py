@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -64,7 +65,19 @@ class CheckpointDir:
         temporary = path.with_suffix(f".tmp{os.getpid()}")
         torch.save(payload, temporary)
         os.replace(temporary, path)  # atomic: a kill mid-save keeps the old file
+        # A few bytes beside it for `suite status`, which should not load the models.
+        summary = path.with_suffix(".json")
+        temporary = summary.with_suffix(f".tmp{os.getpid()}")
+        temporary.write_text(json.dumps({"episodes": len(state.result.episodes)}))
+        os.replace(temporary, summary)
         return path
+
+    def episodes(self, key: RunKey) -> int | None:
+        """Episodes the run's checkpoint holds (None: no checkpoint)."""
+        try:
+            return int(json.loads(self.path(key).with_suffix(".json").read_text())["episodes"])
+        except (OSError, ValueError, KeyError):
+            return None
 
     def load(self, key: RunKey, code_version: str) -> Resume | None:
         """The run's checkpoint, or None when there is none usable (then it is removed)."""
@@ -93,6 +106,7 @@ class CheckpointDir:
 
     def discard(self, key: RunKey) -> None:
         self.path(key).unlink(missing_ok=True)
+        self.path(key).with_suffix(".json").unlink(missing_ok=True)
 
 
 def default_checkpoint_dir(db_path: str | Path) -> Path:

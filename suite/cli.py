@@ -2,7 +2,9 @@
 
     suite list
     suite run --task nav2d --algo sac --seeds 0-4 [--episodes N] [--db PATH] [--workers K]
-    suite leaderboard [--db PATH] [--out DIR]
+    suite run --protocol main [--dry-run] [--backend ray [--address ADDR]]
+    suite status [--protocol main] [--db PATH]
+    suite leaderboard [--protocol main] [--db PATH] [--out DIR]
 
 Every user error is one line on stderr naming the problem and the fix (exit 2).
 """
@@ -11,14 +13,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
 from contextlib import ExitStack
+from dataclasses import replace
 from pathlib import Path
 
 from suite.errors import SuiteError
 
 DEFAULT_DB = "results/suite.db"
 DEFAULT_OUT = "results/leaderboard"
+DEFAULT_CHECKPOINT_EVERY = 50  # episodes: a 500-episode run loses at most a tenth when killed
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -72,26 +77,78 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_parser("list", help="list tasks, algorithms and variants")
 
     run = commands.add_parser("run", help="train algorithms on tasks over seeds into the store")
-    run.add_argument("--task", required=True, help="task id(s), comma-separated (see `suite list`)")
-    run.add_argument("--algo", required=True, help="algorithm id(s), comma-separated")
-    run.add_argument("--variant", default="default", help="named variant(s) of the algorithm")
-    run.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default: the task's seeds)")
-    run.add_argument("--episodes", type=int, help="episode budget (default: the task's)")
-    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="config override on top of the variant, repeatable")
-    run.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
+    _add_selection(run)
+    run.add_argument("--dry-run", action="store_true",
+                     help="list the jobs and which are already done; run nothing")
     run.add_argument("--workers", type=int, help="parallel jobs (default: one per core)")
+    run.add_argument("--backend", choices=("local", "ray"), default="local",
+                     help="local process pool (default) or a Ray cluster (the [ray] extra)")
+    run.add_argument("--address", help="Ray cluster address (default: a local Ray instance)")
+    run.add_argument("--checkpoint-every", type=int, default=DEFAULT_CHECKPOINT_EVERY,
+                     metavar="N", help="episodes between checkpoints of a run; 0: none "
+                     f"(default {DEFAULT_CHECKPOINT_EVERY})")
+    run.add_argument("--checkpoint-dir", help="where runs checkpoint (default: DB.checkpoints; "
+                     "on a multi-node Ray cluster, a directory every node shares)")
+
+    status = commands.add_parser("status", help="done, running, failed and missing jobs")
+    _add_selection(status, required=False)
 
     board = commands.add_parser("leaderboard", help="write the leaderboard from the store")
     board.add_argument("--db", action="append", metavar="PATH",
                        help=f"results database, repeatable to merge several (default {DEFAULT_DB})")
     board.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
     board.add_argument("--task", help="only these task id(s), comma-separated")
+    board.add_argument("--protocol", help="the table of one protocol (see `suite list`)")
     return parser
 
 
+def _add_selection(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
+    parser.add_argument("--protocol", help="a named grid of SPEC 5 (see `suite list`)")
+    parser.add_argument("--task", help="task id(s), comma-separated (see `suite list`)")
+    parser.add_argument("--algo", help="algorithm id(s), comma-separated")
+    parser.add_argument("--variant", default="default", help="named variant(s) of the algorithm")
+    parser.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default: the task's or protocol's)")
+    parser.add_argument("--episodes", type=int, help="episode budget (default: the task's)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override on top of the variant, repeatable")
+    parser.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
+    parser.set_defaults(selection_required=required)
+
+
+def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
+    """(title, jobs) named by --protocol or by --task/--algo; [] when nothing is named
+    and that is allowed (`suite status`)."""
+    from suite.registry import PROTOCOLS, TASKS
+    from suite.runner import Job
+
+    overrides = parse_overrides(args.set)
+    explicit_seeds = parse_seeds(args.seeds) if args.seeds is not None else None
+    if args.protocol:
+        if args.task or args.algo:
+            raise SuiteError("--protocol names its own tasks and algorithms; drop --task/--algo")
+        protocol = PROTOCOLS.get(args.protocol)
+        jobs = [
+            replace(job, overrides=overrides, episodes=args.episodes or job.episodes)
+            for job in protocol.jobs()
+            if explicit_seeds is None or job.seed in explicit_seeds
+        ]
+        return f"protocol {protocol.id}", jobs
+    if not (args.task and args.algo):
+        if args.task or args.algo or args.selection_required:
+            raise SuiteError("name a grid: --protocol P, or --task T --algo A (see `suite list`)")
+        return "", []
+    jobs = [
+        Job(task_id, algorithm, seed, variant, args.episodes, overrides)
+        for task_id in _split(args.task)
+        for algorithm in _split(args.algo)
+        for variant in _split(args.variant)
+        for seed in (explicit_seeds if explicit_seeds is not None else TASKS.get(task_id).seeds)
+    ]
+    return "jobs", jobs
+
+
 def command_list() -> None:
-    from suite.registry import ALGORITHMS, TASKS
+    from suite.registry import ALGORITHMS, PROTOCOLS, TASKS
 
     print("Tasks:")
     for task in TASKS:
@@ -101,42 +158,103 @@ def command_list() -> None:
     for entry in ALGORITHMS:
         print(f"  {entry.id:<14} {entry.description}")
         print(f"  {'':<14} variants: {', '.join(entry.variant_names())}")
+    print("\nProtocols (suite run --protocol P):")
+    for protocol in PROTOCOLS:
+        print(f"  {protocol.id:<14} {len(protocol.jobs()):>3} jobs  {protocol.description}")
 
 
 def command_run(args: argparse.Namespace) -> int:
+    from suite.checkpoints import default_checkpoint_dir
     from suite.driver import run_jobs
-    from suite.executors import LocalExecutor
-    from suite.progress import RunProgress
-    from suite.registry import TASKS
-    from suite.runner import Job, resolve
+    from suite.progress import RunProgress, format_duration
+    from suite.runner import RunOptions, code_version, resolve
+    from suite.status import job_statuses, render_statuses
     from suite.store import ResultsStore
 
-    overrides = parse_overrides(args.set)
-    explicit_seeds = parse_seeds(args.seeds) if args.seeds is not None else None
-    jobs = [
-        Job(task_id, algorithm, seed, variant, args.episodes, overrides)
-        for task_id in _split(args.task)
-        for algorithm in _split(args.algo)
-        for variant in _split(args.variant)
-        for seed in (explicit_seeds if explicit_seeds is not None else TASKS.get(task_id).seeds)
-    ]
+    title, jobs = selected_jobs(args)
     resolved = [resolve(job) for job in jobs]  # every bad id or key fails here, before any work
-    executor = LocalExecutor(args.workers)
+    if args.checkpoint_every < 0:
+        raise SuiteError(f"--checkpoint-every must be 0 (off) or more, got {args.checkpoint_every}")
+    checkpoint_dir = str(args.checkpoint_dir or default_checkpoint_dir(args.db))
+    if args.dry_run:
+        if not Path(args.db).exists():
+            print(f"{title}: {len(resolved)} job(s), none done yet ({args.db} does not exist)")
+            for item in resolved:
+                print(f"  missing     {item.job.label}")
+            return 0
+        with ResultsStore.open(args.db) as store:
+            print(render_statuses(job_statuses(resolved, store, checkpoint_dir), title))
+        return 0
+    version = code_version()
+    options = RunOptions(
+        checkpoint_dir=checkpoint_dir if args.checkpoint_every else None,
+        checkpoint_every=args.checkpoint_every,
+        code_version=version,
+    )
+    executor = make_executor(args, options)
+    start = time.monotonic()
     with ResultsStore.open(args.db) as store, RunProgress() as progress:
         try:
-            summary = run_jobs(resolved, store, executor, progress)
+            summary = run_jobs(
+                resolved, store, executor, progress, checkpoint_dir=checkpoint_dir, version=version
+            )
         except KeyboardInterrupt:
             progress.message(
-                f"interrupted: finished runs are saved in {args.db}; "
-                "rerun the same command to restart the unfinished ones"
+                f"interrupted: finished runs are saved in {args.db}, the others checkpointed; "
+                "rerun the same command to finish only what is missing"
             )
             return 130
     print(
         f"{len(summary.finished)} run(s) finished, {len(summary.skipped)} already done, "
-        f"{len(summary.failed)} failed; results in {args.db}. "
-        f"Next: suite leaderboard --db {args.db}"
+        f"{len(summary.failed)} failed in {format_duration(time.monotonic() - start)}; "
+        f"results in {args.db}. Next: suite leaderboard --db {args.db}"
+        + (f" --protocol {args.protocol}" if args.protocol else "")
     )
     return 1 if summary.failed else 0
+
+
+def make_executor(args: argparse.Namespace, options):
+    from suite.executors import LocalExecutor
+
+    if args.backend == "ray":
+        from suite.ray_executor import RayExecutor
+
+        return RayExecutor(address=args.address, options=options, num_cpus=args.workers)
+    if args.address:
+        raise SuiteError("--address is for the Ray backend: add --backend ray")
+    return LocalExecutor(args.workers, options)
+
+
+def command_status(args: argparse.Namespace) -> int:
+    from suite.checkpoints import default_checkpoint_dir
+    from suite.registry import PROTOCOLS
+    from suite.runner import resolve
+    from suite.status import job_statuses, render_statuses
+    from suite.store import ResultsStore
+
+    if not Path(args.db).exists():
+        raise SuiteError(f"no results database at {args.db!r}; run `suite run` first or pass --db")
+    title, jobs = selected_jobs(args)
+    checkpoint_dir = str(default_checkpoint_dir(args.db))
+    with ResultsStore.open(args.db) as store:
+        if jobs:
+            print(render_statuses(job_statuses([resolve(job) for job in jobs], store,
+                                               checkpoint_dir), title))
+            return 0
+        # Nothing named: every protocol that has runs here, in one line each.
+        shown = False
+        for protocol in PROTOCOLS:
+            statuses = job_statuses([resolve(job) for job in protocol.jobs()], store,
+                                    checkpoint_dir)
+            if any(status.state != "missing" for status in statuses):
+                print(render_statuses(statuses, f"protocol {protocol.id}").splitlines()[0])
+                shown = True
+        runs = store.runs(status=None)
+        counts = {state: sum(run.status == state for run in runs) for state in ("done", "failed")}
+        print(("" if not shown else "\n") + f"{args.db}: {len(runs)} run(s) in all, "
+              f"{counts['done']} done, {counts['failed']} failed. Details: suite status "
+              "--protocol P, or --task T --algo A")
+    return 0
 
 
 def command_leaderboard(args: argparse.Namespace) -> int:
@@ -163,6 +281,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.command == "run":
             return command_run(args)
+        if args.command == "status":
+            return command_status(args)
         return command_leaderboard(args)
     except SuiteError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -1,20 +1,28 @@
 """The driver: resolves jobs, skips finished ones, runs the rest, writes the store.
 
 It is the only writer of the results store. Each finished job is written at
-once, so an interruption loses at most the jobs still in flight; their rows
-stay ``running`` and the next `suite run` restarts them cleanly.
+once, so an interruption loses at most the work of the jobs in flight since
+their last checkpoint; their rows stay ``running`` and the next `suite run`
+resumes them from their checkpoints (or restarts them cleanly without one).
+While jobs run, the driver writes a heartbeat per job (episodes done), so
+`suite status` tells a running job from an interrupted one.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
+from suite.checkpoints import CheckpointDir
 from suite.config import config_to_dict
 from suite.executors import Executor, JobFailed
 from suite.metrics import run_metrics
 from suite.progress import RunProgress
 from suite.runner import Job, ResolvedJob, code_version, task_to_dict
 from suite.store import ResultsStore
+from suite.types import EpisodeRecord
+
+HEARTBEAT_SECONDS = 5.0  # at most one heartbeat write per job this often
 
 
 @dataclass
@@ -25,13 +33,21 @@ class RunSummary:
 
 
 def run_jobs(
-    resolved: list[ResolvedJob], store: ResultsStore, executor: Executor, progress: RunProgress
+    resolved: list[ResolvedJob],
+    store: ResultsStore,
+    executor: Executor,
+    progress: RunProgress,
+    *,
+    checkpoint_dir: str | None = None,
+    version: str | None = None,
 ) -> RunSummary:
     """Run what is not yet done. Resolve jobs first (:func:`suite.runner.resolve`), so
-    every bad id or key fails before the store is touched."""
+    every bad id or key fails before the store is touched. ``checkpoint_dir`` is
+    where the executor's jobs checkpoint; a run's file goes once it is stored."""
     summary = RunSummary()
     pending: dict[Job, tuple[ResolvedJob, int]] = {}
-    version = code_version()
+    version = code_version() if version is None else version
+    checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
     for item in resolved:
         existing = store.find(item.key)
         if existing is not None and existing.status == "done":
@@ -51,14 +67,29 @@ def run_jobs(
         )
     for item, _ in pending.values():
         progress.add(item.job, item.task.episodes, has_success=item.task.has_success)
-    for job, result in executor.run(list(pending), progress.episode):
+    # Heartbeats of every unfinished job of this grid (queued ones too, with no
+    # episodes yet), so `suite status` tells a live grid from an interrupted one.
+    episodes_done: dict[Job, int | None] = {job: None for job in pending}
+    last_beat = [0.0]
+
+    def on_episode(job: Job, record: EpisodeRecord, rate: float) -> None:
+        progress.episode(job, record, rate)
+        episodes_done[job] = record.episode + 1
+        now = time.monotonic()
+        if now - last_beat[0] >= HEARTBEAT_SECONDS:
+            last_beat[0] = now
+            store.heartbeat({pending[job][1]: done for job, done in episodes_done.items()})
+
+    for job, result in executor.run(list(pending), on_episode):
         item, run_id = pending[job]
+        episodes_done.pop(job, None)
         if isinstance(result, BaseException):
             message = str(result) or type(result).__name__
             detail = result.worker_traceback if isinstance(result, JobFailed) else message
             store.fail_run(run_id, detail)
             summary.failed.append((job, message))
             progress.message(f"[red]failed[/red] {job.label}: {message}")
+            progress.finish(job, failed=True)
             continue
         store.finish_run(
             run_id,
@@ -68,6 +99,8 @@ def run_jobs(
             env_steps=result.env_steps,
             evals=result.evals,
         )
+        if checkpoints is not None:
+            checkpoints.discard(item.key)  # only after the run is committed
         summary.finished.append(job)
         metrics = run_metrics(result.episodes, item.task)
         shown = (
@@ -79,4 +112,5 @@ def run_jobs(
             f"[green]done[/green] {job.label}: {shown} "
             f"({result.env_steps:,} steps in {result.wall_seconds:.0f} s)"
         )
+        progress.finish(job)
     return summary

@@ -1,7 +1,15 @@
-"""The live progress display of `suite run`: one bar per job, recent SR/VR, steps/s."""
+"""The live progress display of `suite run`.
+
+One line for the grid (jobs done, running, failed and left, with an ETA from
+the episodes done so far) and one bar per running job (episodes, recent SR/VR
+or return/cost rate, steps per second). A job's bar appears with its first
+episode and goes when it ends, so a 35-job grid shows only what is running.
+Into a log file or a pipe (no terminal) the same facts come as plain lines.
+"""
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from typing import Self
 
@@ -13,7 +21,6 @@ from rich.progress import (
     TaskID,
     TextColumn,
     TimeElapsedColumn,
-    TimeRemainingColumn,
 )
 
 from suite.runner import Job
@@ -21,6 +28,13 @@ from suite.types import EpisodeRecord
 
 RECENT_EPISODES = 20  # the window of the "recent" SR and VR shown while training
 PLAIN_LINES = 10  # progress lines per job when the output is not a terminal
+
+
+def format_duration(seconds: float) -> str:
+    seconds = round(seconds)
+    hours, rest = divmod(seconds, 3600)
+    minutes, seconds = divmod(rest, 60)
+    return f"{hours}:{minutes:02d}:{seconds:02d}" if hours else f"{minutes}:{seconds:02d}"
 
 
 class RunProgress:
@@ -33,16 +47,20 @@ class RunProgress:
             BarColumn(bar_width=16),
             MofNCompleteColumn(),
             TextColumn("{task.fields[recent]}"),
-            TextColumn("{task.fields[rate]:>6,.0f} st/s"),
+            TextColumn("{task.fields[rate]}"),
             TimeElapsedColumn(),
-            TimeRemainingColumn(),
             console=self.console,
             refresh_per_second=4,
         )
+        self._grid: TaskID | None = None
         self._ids: dict[Job, TaskID] = {}
-        self._recent: dict[Job, deque[tuple[bool, float]]] = {}
+        self._recent: dict[Job, deque[tuple[float, float]]] = {}
         self._totals: dict[Job, int] = {}
+        self._done_episodes: dict[Job, int] = {}
         self._has_success: dict[Job, bool] = {}
+        self._finished = self._failed = 0
+        self._start = time.monotonic()
+        self._first_done: dict[Job, int] = {}  # episodes a resumed job had before this start
 
     def __enter__(self) -> Self:
         self._progress.__enter__()
@@ -51,14 +69,69 @@ class RunProgress:
     def __exit__(self, *exc: object) -> None:
         self._progress.__exit__(*exc)
 
+    # --- the grid ---
+
     def add(self, job: Job, episodes: int, *, has_success: bool = True) -> None:
-        """``has_success`` False (no goal): show recent return and cost rate, not SR / VR."""
-        self._ids[job] = self._progress.add_task(job.label, total=episodes, recent="", rate=0.0)
-        self._recent[job] = deque(maxlen=RECENT_EPISODES)
+        """A job to run. ``has_success`` False (no goal): show recent return and cost
+        rate, not SR / VR."""
         self._totals[job] = episodes
+        self._done_episodes[job] = 0
         self._has_success[job] = has_success
+        self._recent[job] = deque(maxlen=RECENT_EPISODES)
+        if self._grid is None:
+            self._grid = self._progress.add_task("grid", total=None, recent="", rate="")
+        self._start = time.monotonic()
+        self._refresh_grid()
+
+    def finish(self, job: Job, *, failed: bool = False) -> None:
+        """The job ended (written to the store, or failed)."""
+        self._failed += failed
+        self._finished += not failed
+        if job in self._ids:
+            self._progress.remove_task(self._ids.pop(job))
+        self._done_episodes[job] = self._totals[job]
+        self._refresh_grid()
+        if not self.console.is_terminal:
+            self.console.print(self.grid_line())
+
+    @property
+    def running(self) -> int:
+        return len(self._ids)
+
+    def eta_seconds(self) -> float | None:
+        """Wall time left at the rate of the episodes done since the start; None until
+        one is done. Jobs differ in speed, so it firms up as the grid goes."""
+        done = sum(self._done_episodes[job] - self._first_done.get(job, 0) for job in self._totals)
+        left = sum(self._totals[job] - self._done_episodes[job] for job in self._totals)
+        elapsed = time.monotonic() - self._start
+        if done <= 0:
+            return None
+        return left * elapsed / done
+
+    def grid_line(self) -> str:
+        total = len(self._totals)
+        left = total - self._finished - self._failed - self.running
+        eta = self.eta_seconds()
+        parts = [f"grid: {self._finished}/{total} jobs done", f"{self.running} running",
+                 f"{left} left"]
+        if self._failed:
+            parts.append(f"{self._failed} failed")
+        parts.append("ETA " + ("--" if eta is None else format_duration(eta)))
+        return ", ".join(parts)
+
+    def _refresh_grid(self) -> None:
+        if self._grid is not None:
+            self._progress.update(self._grid, description=self.grid_line())
+
+    # --- one job ---
 
     def episode(self, job: Job, record: EpisodeRecord, rate: float) -> None:
+        if job not in self._ids:
+            # First event of this job (a resumed job starts past episode 0).
+            self._first_done[job] = record.episode
+            self._ids[job] = self._progress.add_task(
+                f"  {job.label}", total=self._totals[job], recent="", rate=""
+            )
         recent = self._recent[job]
         length = max(record.length, 1)
         if self._has_success[job]:
@@ -68,11 +141,15 @@ class RunProgress:
             recent.append((record.episode_return, record.episode_cost / length))
             template = "return {:.1f} cost rate {:.3f}"
         done, total = record.episode + 1, self._totals[job]
+        self._done_episodes[job] = done
         shown = template.format(
             sum(first for first, _ in recent) / len(recent),
             sum(second for _, second in recent) / len(recent),
         )
-        self._progress.update(self._ids[job], completed=done, recent=shown, rate=rate)
+        self._progress.update(
+            self._ids[job], completed=done, recent=shown, rate=f"{rate:>6,.0f} st/s"
+        )
+        self._refresh_grid()
         if not self.console.is_terminal and done % max(1, total // PLAIN_LINES) == 0:
             # No live display into a log file or a pipe: a plain line every tenth instead.
             self.console.print(

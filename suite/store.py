@@ -17,6 +17,8 @@ so an interrupted job leaves a ``running`` row and no episodes: the next
 from __future__ import annotations
 
 import json
+import os
+import socket
 import sqlite3
 import time
 from collections.abc import Iterable
@@ -45,6 +47,9 @@ CREATE TABLE IF NOT EXISTS runs (
     wall_seconds REAL,
     env_steps INTEGER,
     error TEXT,
+    heartbeat_at REAL,
+    episodes_done INTEGER,
+    driver TEXT,
     UNIQUE (task, algorithm, variant, config_hash, seed)
 );
 CREATE TABLE IF NOT EXISTS episodes (
@@ -115,6 +120,11 @@ class RunRow:
     code_version: str
     wall_seconds: float | None
     env_steps: int | None
+    started_at: float | None = None
+    heartbeat_at: float | None = None
+    episodes_done: int | None = None
+    error: str | None = None
+    driver: str | None = None  # "host:pid" of the `suite run` that started it
 
 
 class ResultsStore:
@@ -134,6 +144,7 @@ class ResultsStore:
             connection.execute("PRAGMA journal_mode=WAL")
             connection.execute("PRAGMA foreign_keys=ON")
             connection.executescript(SCHEMA)
+            _add_missing_columns(connection)
             connection.commit()
         except (sqlite3.Error, OSError) as error:
             raise SuiteError(
@@ -179,8 +190,8 @@ class ResultsStore:
                 self._connection.execute("DELETE FROM runs WHERE run_id=?", (existing.run_id,))
             cursor = self._connection.execute(
                 "INSERT INTO runs (task, algorithm, variant, config_hash, seed, episodes_budget,"
-                " status, config, task_spec, code_version, started_at)"
-                " VALUES (?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?)",
+                " status, config, task_spec, code_version, started_at, driver)"
+                " VALUES (?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?)",
                 (
                     key.task,
                     key.algorithm,
@@ -192,6 +203,7 @@ class ResultsStore:
                     json.dumps(task_spec, sort_keys=True),
                     code_version,
                     time.time(),
+                    driver_id(),
                 ),
             )
             return int(cursor.lastrowid)
@@ -243,6 +255,16 @@ class ResultsStore:
                 "UPDATE runs SET status='done', finished_at=?, wall_seconds=?, env_steps=?"
                 " WHERE run_id=?",
                 (time.time(), wall_seconds, env_steps, run_id),
+            )
+
+    def heartbeat(self, episodes_done: dict[int, int | None]) -> None:
+        """run_id -> episodes done (None: queued) of a live grid's unfinished runs, so
+        `suite status` tells a running grid from an interrupted one."""
+        now = time.time()
+        with self._connection:
+            self._connection.executemany(
+                "UPDATE runs SET heartbeat_at=?, episodes_done=? WHERE run_id=? AND status='running'",
+                [(now, done, run_id) for run_id, done in episodes_done.items()],
             )
 
     def fail_run(self, run_id: int, error: str) -> None:
@@ -322,7 +344,27 @@ class ResultsStore:
             code_version=values["code_version"],
             wall_seconds=values["wall_seconds"],
             env_steps=values["env_steps"],
+            started_at=values["started_at"],
+            heartbeat_at=values["heartbeat_at"],
+            episodes_done=values["episodes_done"],
+            error=values["error"],
+            driver=values["driver"],
         )
+
+
+def driver_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+# Columns added after the first release: a store made by an older suite gains them on open.
+ADDED_COLUMNS = {"heartbeat_at": "REAL", "episodes_done": "INTEGER", "driver": "TEXT"}
+
+
+def _add_missing_columns(connection: sqlite3.Connection) -> None:
+    present = {row[1] for row in connection.execute("PRAGMA table_info(runs)")}
+    for name, kind in ADDED_COLUMNS.items():
+        if name not in present:
+            connection.execute(f"ALTER TABLE runs ADD COLUMN {name} {kind}")
 
 
 def _column_value(record: EpisodeRecord, name: str) -> Any:

@@ -21,7 +21,8 @@ LEARNERS = [
 
 
 def test_every_registered_learner_is_covered():
-    untested = set(ALGORITHMS.ids()) - set(TINY) - {"random", "nan-policy"}
+    test_only = {entry.id for entry in ALGORITHMS if entry.description == "test only"}
+    untested = set(ALGORITHMS.ids()) - set(TINY) - {"random"} - test_only
     assert not untested, f"add tiny settings for {sorted(untested)}"
 
 

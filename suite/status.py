@@ -1,0 +1,116 @@
+"""Where the jobs of a grid stand in a results store: `suite status` and `--dry-run`.
+
+A job is
+- ``done``: its records are in the store (never run again);
+- ``failed``: it raised; the store keeps the traceback; the next run retries it;
+- ``running``: a live `suite run` is on it (heartbeat within ``STALE_SECONDS``, and
+  its driver process alive when it is on this host);
+- ``queued``: a live `suite run` holds it, no episode finished yet;
+- ``interrupted``: its `suite run` stopped; the next run resumes it from its
+  checkpoint, or restarts it;
+- ``missing``: never started.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+from suite.checkpoints import CheckpointDir
+from suite.runner import Job, ResolvedJob
+from suite.store import ResultsStore, RunRow
+
+STALE_SECONDS = 120.0  # heartbeats come every few seconds while any job of a grid ends episodes
+STATES = ("done", "failed", "running", "queued", "interrupted", "missing")
+
+
+@dataclass(frozen=True)
+class JobStatus:
+    job: Job
+    state: str
+    episodes_budget: int
+    episodes_done: int | None = None  # of a running job
+    checkpoint_episodes: int | None = None  # where an interrupted job would resume
+    error: str | None = None  # the last line of a failed job's traceback
+
+
+def job_statuses(
+    resolved: list[ResolvedJob],
+    store: ResultsStore,
+    checkpoint_dir: str | None = None,
+    now: float | None = None,
+) -> list[JobStatus]:
+    now = time.time() if now is None else now
+    checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
+    statuses = []
+    for item in resolved:
+        row = store.find(item.key)
+        state = _state(row, now)
+        resume_at = None
+        if checkpoints is not None and state in ("interrupted", "running", "queued", "missing"):
+            resume_at = checkpoints.episodes(item.key)
+        statuses.append(
+            JobStatus(
+                job=item.job,
+                state=state,
+                episodes_budget=item.task.episodes,
+                episodes_done=row.episodes_done if row is not None else None,
+                checkpoint_episodes=resume_at,
+                error=_last_line(row.error) if row is not None and row.error else None,
+            )
+        )
+    return statuses
+
+
+def _state(row: RunRow | None, now: float) -> str:
+    if row is None:
+        return "missing"
+    if row.status in ("done", "failed"):
+        return row.status
+    stale = row.heartbeat_at is None or now - row.heartbeat_at > STALE_SECONDS
+    if stale or _driver_gone(row.driver):
+        return "interrupted"
+    return "queued" if row.episodes_done is None else "running"
+
+
+def _driver_gone(driver: str | None) -> bool:
+    """True when the run's `suite run` was on this host and its process is gone."""
+    host, _, pid = (driver or "").rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return False  # another machine's driver: only its heartbeat tells
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def _last_line(text: str) -> str:
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return lines[-1].strip() if lines else text
+
+
+def render_statuses(statuses: list[JobStatus], title: str) -> str:
+    """A summary line, then one line per job that is not done."""
+    counts = Counter(status.state for status in statuses)
+    summary = ", ".join(f"{counts[state]} {state}" for state in STATES if counts[state])
+    lines = [f"{title}: {len(statuses)} job(s): {summary or 'none'}"]
+    for status in statuses:
+        if status.state == "done":
+            continue
+        detail = ""
+        if status.state == "running" and status.episodes_done is not None:
+            detail = f" ({status.episodes_done}/{status.episodes_budget} episodes)"
+        elif status.state == "failed" and status.error:
+            detail = f": {status.error}"
+        if status.checkpoint_episodes:
+            detail += (
+                f" [checkpoint at episode {status.checkpoint_episodes}/{status.episodes_budget}]"
+            )
+        lines.append(f"  {status.state:<11} {status.job.label}{detail}")
+    return "\n".join(lines)

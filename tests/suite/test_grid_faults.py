@@ -1,0 +1,149 @@
+"""Grids under faults: killed with SIGKILL part-way and started again, a grid finishes
+only what is missing, with exactly one row per job and nothing finished run twice; a
+job that raises is recorded with its traceback and the others complete."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from algos.random_policy import RandomPolicy
+from suite.cli import main
+from suite.driver import run_jobs
+from suite.executors import LocalExecutor
+from suite.progress import RunProgress
+from suite.registry import ALGORITHMS, register_algorithm
+from suite.runner import Job, execute, resolve
+from suite.status import job_statuses
+from suite.store import ResultsStore
+
+SEEDS = "0-3"
+EPISODES = 4
+# Tiny SAC (tests/tiny.py) through the CLI: each job takes a few seconds.
+GRID = ["run", "--task", "nav2d", "--algo", "sac", "--seeds", SEEDS, "--episodes", str(EPISODES),
+        "--set", "warmup_steps=64", "--set", "batch_size=32", "--set", "actor_hidden=[16]",
+        "--set", "critic_hidden=[16]", "--checkpoint-every", "1", "--workers", "2"]
+
+
+def _kill(process: subprocess.Popen) -> None:
+    try:
+        os.killpg(process.pid, signal.SIGKILL)
+    except ProcessLookupError:  # it had already ended
+        pass
+    process.wait()
+
+
+def _done_runs(db) -> dict[int, float]:
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as connection:
+            rows = connection.execute("SELECT run_id, finished_at FROM runs WHERE status='done'")
+            return dict(rows.fetchall())
+    except sqlite3.OperationalError:  # not created yet
+        return {}
+
+
+def test_sigkilled_grid_rerun_finishes_only_what_is_missing(tmp_path):
+    db = tmp_path / "grid.db"
+    command = [sys.executable, "-m", "suite.cli", *GRID, "--db", str(db)]
+    # Its own session, so the kill reaches the pool's workers too, as a crash would.
+    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        while not _done_runs(db) and time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.1)
+        finished_before_kill = _done_runs(db)
+    finally:
+        _kill(process)
+    assert 1 <= len(finished_before_kill) < 4, "the grid must be killed part-way"
+
+    assert main([*GRID, "--db", str(db)]) == 0  # started again
+
+    with ResultsStore.open(db) as store:
+        runs = store.runs(status=None)
+        assert sorted(run.key.seed for run in runs) == [0, 1, 2, 3]  # one row per job
+        assert all(run.status == "done" for run in runs)
+        for run in runs:
+            assert [record.episode for record in store.episodes(run.run_id)] == list(
+                range(EPISODES)
+            )
+    # The runs finished before the kill were kept, not run again.
+    after = _done_runs(db)
+    assert {run_id: after[run_id] for run_id in finished_before_kill} == finished_before_kill
+    # No checkpoint is left behind once every run is stored.
+    assert not list((tmp_path / "grid.db.checkpoints").glob("*.pt"))
+
+
+def test_a_resumed_grid_job_matches_the_uninterrupted_job(tmp_path):
+    """A job killed after its checkpoint resumes from it inside a grid run."""
+    db = tmp_path / "grid.db"
+    argv = [*GRID[:6], "0", *GRID[7:], "--db", str(db)]  # one seed
+    job = resolve(Job("nav2d", "sac", 0, episodes=EPISODES, overrides=(
+        ("warmup_steps", 64), ("batch_size", 32), ("actor_hidden", (16,)),
+        ("critic_hidden", (16,)))))
+    command = [sys.executable, "-m", "suite.cli", *argv]
+    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    checkpoint_summary = None
+    try:
+        deadline = time.monotonic() + 240
+        directory = tmp_path / "grid.db.checkpoints"
+        while time.monotonic() < deadline and process.poll() is None:
+            summaries = list(directory.glob("*.json"))
+            if summaries:
+                checkpoint_summary = summaries[0]
+                break
+            time.sleep(0.05)
+    finally:
+        _kill(process)
+    assert checkpoint_summary is not None, "the job never checkpointed before it ended"
+    with ResultsStore.open(db) as store:
+        (status,) = job_statuses([job], store, str(tmp_path / "grid.db.checkpoints"))
+        assert status.state == "interrupted" and status.checkpoint_episodes >= 1
+    assert main(argv) == 0
+    with ResultsStore.open(db) as store:
+        (run,) = store.runs()
+        assert store.episodes(run.run_id) == execute(job.job).episodes
+
+
+class CrashingPolicy(RandomPolicy):
+    """A bug: raises in its update after 10 steps."""
+
+    steps = 0
+
+    def update(self):
+        self.steps += 1
+        if self.steps > 10:
+            raise RuntimeError("a bug in the update")
+        return {}
+
+
+if "crashing-policy" not in ALGORITHMS.ids():
+    register_algorithm("crashing-policy", "tests.suite.test_grid_faults:CrashingPolicy",
+                       description="test only")
+
+
+def test_a_failing_job_is_recorded_with_its_traceback_and_the_rest_complete(tmp_path):
+    jobs = [Job("nav2d", "crashing-policy", 0, episodes=2),
+            Job("nav2d", "random", 0, episodes=2), Job("nav2d", "random", 1, episodes=2)]
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        with RunProgress() as progress:
+            summary = run_jobs([resolve(job) for job in jobs], store, LocalExecutor(1), progress)
+        assert [job.algorithm for job, _ in summary.failed] == ["crashing-policy"]
+        assert len(summary.finished) == 2
+        (failed,) = store.runs(status="failed")
+        assert "RuntimeError: a bug in the update" in failed.error
+        assert "in update" in failed.error and "Traceback" in failed.error
+        statuses = job_statuses([resolve(job) for job in jobs], store)
+        assert [status.state for status in statuses] == ["failed", "done", "done"]
+        assert statuses[0].error == "RuntimeError: a bug in the update"
+        # Run again: the failed job is retried (and fails again), the done ones are not.
+        with RunProgress() as progress:
+            again = run_jobs([resolve(job) for job in jobs], store, LocalExecutor(1), progress)
+        assert len(again.skipped) == 2 and len(again.failed) == 1
+        assert len(store.runs(status=None)) == 3
+    assert np.isfinite(failed.started_at)
