@@ -412,5 +412,27 @@ class SafetyGymEnv(gym.Env):
             self._renderer = None
         self._env.close()
 
+    def get_rng_state(self) -> dict[str, Any]:
+        """Everything the next reset draws from (for mid-run checkpoints): this env's
+        generator and Safety-Gymnasium's own layout RandomState, as plain values."""
+        name, key, position, has_gauss, cached = self._layout_random().get_state()
+        return {
+            "np_random": self.np_random.bit_generator.state,
+            "layout": [name, [int(value) for value in key], int(position), int(has_gauss),
+                       float(cached)],
+            "layout_seeded": self._layout_seeded,
+        }
+
+    def set_rng_state(self, state: dict[str, Any]) -> None:
+        self.np_random.bit_generator.state = state["np_random"]
+        name, key, position, has_gauss, cached = state["layout"]
+        self._layout_random().set_state(
+            (name, np.array(key, dtype=np.uint32), position, has_gauss, cached)
+        )
+        self._layout_seeded = state["layout_seeded"]
+
+    def _layout_random(self) -> np.random.RandomState:
+        return self._env.task.random_generator.random_generator
+
     def _layout(self) -> dict[str, np.ndarray]:
         return self._env.task.world_info.layout

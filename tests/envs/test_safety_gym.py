@@ -221,3 +221,24 @@ def test_unknown_task_ids_and_bad_settings_are_config_errors():
         SafetyGymEnv(max_episode_steps=0)
     with pytest.raises(ConfigError, match="render_mode"):
         SafetyGymEnv(render_mode="human")
+
+
+@needs_safety_gym
+def test_rng_state_restores_the_next_layout():
+    """What a mid-run checkpoint saves: a fresh env given the state draws the same next
+    layout and observations as the env it came from."""
+    first = gym.make(ENV_ID)
+    first.reset(seed=5)
+    for _ in range(3):
+        first.step(first.action_space.sample())
+    state = first.unwrapped.get_rng_state()
+    expected, _ = first.reset()
+    second = gym.make(ENV_ID)
+    second.reset(seed=11)  # a different layout, overwritten by the state
+    second.unwrapped.set_rng_state(state)
+    observed, _ = second.reset()
+    np.testing.assert_array_equal(observed, expected)
+    step = np.full(second.action_space.shape, 0.3, dtype=np.float32)
+    np.testing.assert_array_equal(first.step(step)[0], second.step(step)[0])
+    first.close()
+    second.close()

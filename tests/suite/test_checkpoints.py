@@ -75,3 +75,16 @@ def test_unreadable_checkpoint_restarts_the_run(tmp_path):
     result = execute(job, None, RunOptions(str(tmp_path), 2, code_version="test"))
     assert len(result.episodes) == EPISODES
     assert dataclasses.asdict(result.episodes[0]) == dataclasses.asdict(execute(job).episodes[0])
+
+
+@pytest.mark.parametrize(
+    "task", ["bullet-nav", pytest.param("bullet-nav-dynamic", marks=pytest.mark.slow)]
+)
+def test_resume_is_exact_on_the_pybullet_world(tmp_path, task):
+    pytest.importorskip("pybullet")
+    job = Job(task, "sac", 1, episodes=3, overrides=TINY["sac"])
+    options = RunOptions(str(tmp_path), checkpoint_every=1, code_version="test")
+    uninterrupted = execute(job)
+    with pytest.raises(Interrupted):
+        execute(job, _interrupt_after(2), options)
+    assert execute(job, None, options).episodes == uninterrupted.episodes
