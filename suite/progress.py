@@ -51,6 +51,7 @@ class RunProgress:
             TimeElapsedColumn(),
             console=self.console,
             refresh_per_second=4,
+            disable=not self.console.is_terminal,  # plain lines instead (see episode())
         )
         self._grid: TaskID | None = None
         self._ids: dict[Job, TaskID] = {}
@@ -79,7 +80,7 @@ class RunProgress:
         self._has_success[job] = has_success
         self._recent[job] = deque(maxlen=RECENT_EPISODES)
         if self._grid is None:
-            self._grid = self._progress.add_task("grid", total=None, recent="", rate="")
+            self._grid = self._progress.add_task("grid", total=0, recent="", rate="")
         self._start = time.monotonic()
         self._refresh_grid()
 
@@ -120,8 +121,13 @@ class RunProgress:
         return ", ".join(parts)
 
     def _refresh_grid(self) -> None:
-        if self._grid is not None:
-            self._progress.update(self._grid, description=self.grid_line())
+        if self._grid is not None:  # the grid's bar counts episodes over all its jobs
+            self._progress.update(
+                self._grid,
+                description=self.grid_line(),
+                total=sum(self._totals.values()),
+                completed=sum(self._done_episodes.values()),
+            )
 
     # --- one job ---
 
