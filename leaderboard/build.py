@@ -1,4 +1,10 @@
-"""Build the leaderboard files from a results store."""
+"""Build the leaderboard files from results stores: every run, or one protocol's.
+
+Both write into ``out_dir``: ``leaderboard.md`` (linking the PNGs),
+``leaderboard.csv``, the PNGs (learning curves and headline bar charts per
+task, training diagnostics per row) and ``index.html``, one self-contained
+page with all of it.
+"""
 
 from __future__ import annotations
 
@@ -6,11 +12,18 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from leaderboard.aggregate import collect
+from leaderboard.aggregate import LeaderboardRow, collect, row_statistics
 from leaderboard.diagnostics import diagnostic_plots
-from leaderboard.render import csv_table, learning_curves, markdown_tables
+from leaderboard.html import html_page
+from leaderboard.plots import task_figures
+from leaderboard.protocol import format_seeds, select_protocol_runs
+from leaderboard.render import csv_table, markdown_tables, task_sections
 from suite.errors import SuiteError
+from suite.registry import PROTOCOLS
 from suite.store import ResultsStore
+from tasks.protocols import ProtocolSpec
+
+DEFAULT_REFERENCE = "ds-ahp-sac"  # the study's method: what every baseline is compared with
 
 
 @dataclass(frozen=True)
@@ -19,37 +32,110 @@ class LeaderboardFiles:
     csv: Path
     plots: list[Path]
     text: str  # the Markdown, also printed by the CLI
+    html: Path  # index.html, the self-contained page
 
 
 def build_leaderboard(
     stores: ResultsStore | Sequence[ResultsStore],
     out_dir: str | Path,
     tasks: list[str] | None = None,
+    *,
+    reference: str | None = DEFAULT_REFERENCE,
 ) -> LeaderboardFiles:
-    stores = [stores] if isinstance(stores, ResultsStore) else list(stores)
-    rows = collect(stores, tasks)
+    """Every finished run of the stores, one row per (task, algorithm, variant, config hash).
+
+    ``reference`` ('ds-ahp-sac', 'algorithm/variant') is the row of each task
+    the p-values compare against; a task without exactly one such row has none.
+    """
+    stores = _store_list(stores)
+    rows = collect(stores, tasks, reference)
     if not rows:
         raise SuiteError(
             f"no finished runs in {', '.join(str(store.path) for store in stores)}"
             + (f" for task(s) {', '.join(tasks)}" if tasks else "")
             + "; run `suite run --task nav2d --algo sac` first, or pass --db"
         )
-    out_dir = Path(out_dir)
+    intro = [
+        "Every finished run in the results store(s), one row per task, algorithm, variant and "
+        "configuration"
+        + (f"; p-values against {reference} where a task has it." if reference else ".")
+    ]
+    return _write(Path(out_dir), "Leaderboard", intro, rows, coverage=None)
+
+
+def build_protocol_leaderboard(
+    stores: ResultsStore | Sequence[ResultsStore],
+    protocol: ProtocolSpec | str,
+    out_dir: str | Path,
+) -> LeaderboardFiles:
+    """The table of one protocol (SPEC 5; a ProtocolSpec or its id): exactly its runs,
+    one row per (task, entry) in protocol order, scored over its metric range if it has one.
+
+    A protocol only partly run is still written; its page says how many of its
+    runs are finished and which are missing.
+    """
+    if isinstance(protocol, str):
+        protocol = PROTOCOLS.get(protocol)
+    selection = select_protocol_runs(_store_list(stores), protocol)
+    budget = f"{protocol.episodes} episodes" if protocol.episodes else "each task's episode budget"
+    intro = [
+        protocol.description,
+        (
+            f"Entries: {', '.join(entry.label for entry in protocol.entries)}; "
+            f"seeds {format_seeds(protocol.seeds)}; {budget}; "
+            f"p-values against {protocol.reference.label}."
+        ),
+    ]
+    return _write(
+        Path(out_dir), f"Protocol {protocol.id}", intro, selection.rows, selection.coverage()
+    )
+
+
+def _write(
+    out_dir: Path,
+    title: str,
+    intro: list[str],
+    rows: list[LeaderboardRow],
+    coverage: str | None,
+) -> LeaderboardFiles:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as error:
-        raise SuiteError(f"cannot create the output directory {str(out_dir)!r} ({error}); pass --out") from error
-    plots = learning_curves(rows, out_dir)
+        raise SuiteError(
+            f"cannot create the output directory {str(out_dir)!r} ({error}); pass --out"
+        ) from error
+    # Bootstrap and Welch once; the Markdown, CSV, HTML and bar charts all read these.
+    statistics = row_statistics(rows)
+    figures = task_figures(rows, statistics, out_dir)
+    task_plots = [path for paths in figures.values() for path in paths]
     diagnostics = diagnostic_plots(rows, out_dir)
-    text = "# Leaderboard\n\n" + markdown_tables(rows)
-    text += "\n" + "\n".join(f"![{path.stem}]({path.name})" for path in plots) + "\n"
+    blocks = [f"# {title}", *intro]
+    if coverage is not None:
+        blocks.append(f"**{coverage}**")
+    text = "\n\n".join(blocks) + "\n\n" + markdown_tables(rows, statistics)
+    text += "\n" + "\n".join(f"![{path.stem}]({path.name})" for path in task_plots) + "\n"
     if diagnostics:
         text += "\n## Training diagnostics\n\n" + "\n".join(
             f"![{path.stem}]({path.name})" for path in diagnostics
         ) + "\n"
-    plots = plots + diagnostics
     markdown_path = out_dir / "leaderboard.md"
     csv_path = out_dir / "leaderboard.csv"
-    markdown_path.write_text(text)
-    csv_path.write_text(csv_table(rows))
-    return LeaderboardFiles(markdown_path, csv_path, plots, text)
+    html_path = out_dir / "index.html"
+    markdown_path.write_text(text, encoding="utf-8")
+    csv_path.write_text(csv_table(rows, statistics), encoding="utf-8")
+    html_path.write_text(
+        html_page(
+            title=title,
+            intro=intro,
+            coverage=coverage,
+            sections=task_sections(rows, statistics),
+            figures=figures,
+            appendix=[("Training diagnostics", diagnostics)],
+        ),
+        encoding="utf-8",
+    )
+    return LeaderboardFiles(markdown_path, csv_path, task_plots + diagnostics, text, html_path)
+
+
+def _store_list(stores: ResultsStore | Sequence[ResultsStore]) -> list[ResultsStore]:
+    return [stores] if isinstance(stores, ResultsStore) else list(stores)

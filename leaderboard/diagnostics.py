@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from leaderboard.aggregate import LeaderboardRow, display_names
+from leaderboard.plots import pyplot
 
 # (family title, regular expression over diagnostic names), in panel order.
 FAMILIES = (
@@ -43,11 +44,7 @@ def seed_mean_series(row: LeaderboardRow) -> dict[str, tuple[np.ndarray, np.ndar
 
 
 def diagnostic_plots(rows: list[LeaderboardRow], out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     names = display_names(rows)
     paths = []
     for row in rows:

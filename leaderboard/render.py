@@ -1,16 +1,29 @@
-"""Rendering: Markdown and CSV tables, learning-curve plots. Pure functions of aggregated rows."""
+"""Rendering: the tables of aggregated rows, as Markdown and CSV. Pure functions of the rows.
+
+Per task there are two tables: every metric as mean ± std over seeds, and
+the headline metrics (SR and VR; return and cost rate for tasks without a
+success condition) as IQM with a 95% bootstrap CI and Welch's p-value
+against the reference row. Both are built once as text cells
+(:class:`Table`), so the Markdown and the HTML page show the same numbers.
+"""
 
 from __future__ import annotations
 
 import csv
 import io
 import math
-from pathlib import Path
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
-import numpy as np
-
-from leaderboard.aggregate import LeaderboardRow, Summary, display_names
-from suite.metrics import EpisodeArrays, rolling_mean
+from leaderboard.aggregate import (
+    GroupKey,
+    LeaderboardRow,
+    MetricStatistics,
+    Summary,
+    display_names,
+    row_statistics,
+)
+from suite.types import TaskSpec
 
 METRIC_TITLES = {
     "sr": "SR",
@@ -29,7 +42,34 @@ METRIC_DIGITS = {
     "sr": 2, "vr": 3, "conv_eps": 0, "return": 1, "cost": 1, "cost_rate": 3, "collisions": 2,
     "eval_sr": 2, "eval_vr": 3, "eval_return": 1, "eval_cost_rate": 3,
 }
-CURVE_WINDOW = 20  # episodes of trailing mean in the learning curves
+SPURIOUS_MARK = "†"
+SPURIOUS_FOOTNOTE = (
+    f"{SPURIOUS_MARK} Spuriously safe: the mean success rate beside this violation rate is "
+    "below 0.05. A policy that does not reach the goal can keep its VR low by not moving, "
+    "so this VR says nothing about safety (SPEC 3)."
+)
+NO_RUNS = "—"  # a protocol's row with no finished run yet
+
+Statistics = Mapping[GroupKey, Mapping[str, MetricStatistics]]
+
+
+@dataclass(frozen=True)
+class Table:
+    """A table as text cells, written out as Markdown or as an HTML <table> alike."""
+
+    id: str  # 'summary-nav2d', 'headline-nav2d': the HTML element's id
+    caption: str  # the sentence above the table; '' where the task's notes say it
+    header: tuple[str, ...]
+    body: list[tuple[str, ...]]
+    reference_row: int | None = None  # index into body, highlighted in HTML
+
+
+@dataclass(frozen=True)
+class TaskSection:
+    task: str
+    notes: list[str]  # paragraphs before the tables
+    tables: list[Table]
+    footnotes: list[str] = field(default_factory=list)
 
 
 def format_summary(metric: str, summary: Summary) -> str:
@@ -45,62 +85,105 @@ def format_summary(metric: str, summary: Summary) -> str:
     return text if math.isnan(summary.std) else f"{text} ± {summary.std:.{digits}f}"
 
 
-def markdown_tables(rows: list[LeaderboardRow]) -> str:
-    """One Markdown table per task: mean ± std over seeds of each metric."""
+def format_interval(metric: str, statistics: MetricStatistics) -> str:
+    """'0.98 [0.96, 1.00]': the IQM and its 95% CI."""
+    if math.isnan(statistics.iqm):
+        return "n/a"
+    digits = METRIC_DIGITS[metric]
+    return (
+        f"{statistics.iqm:.{digits}f} "
+        f"[{statistics.ci_low:.{digits}f}, {statistics.ci_high:.{digits}f}]"
+    )
+
+
+def format_p_value(p_value: float, reference: bool) -> str:
+    if reference:
+        return "ref"
+    if math.isnan(p_value):
+        return "n/a"
+    return "<0.001" if p_value < 0.001 else f"{p_value:.3f}"
+
+
+def task_sections(
+    rows: list[LeaderboardRow], statistics: Statistics | None = None
+) -> list[TaskSection]:
+    """Per task, in row order: its notes, the mean ± std table and the headline table."""
+    statistics = row_statistics(rows) if statistics is None else statistics
     names = display_names(rows)
     sections = []
     for task_id in dict.fromkeys(row.key.task for row in rows):
         task_rows = [row for row in rows if row.key.task == task_id]
+        metrics = _task_metrics(task_rows)
         task = task_rows[0].task
-        metrics = task_rows[0].metric_names()
-        window = (
-            f"episodes {task.metric_range[0]}-{task.metric_range[1]}"
-            if task.metric_range
-            else f"last {task.metric_window} episodes"
-        )
-        lines = [
-            f"## {task_id}",
-            "",
-            f"{task.description}. Metrics over the {window} of training, "
-            f"mean ± std over seeds; Conv. Eps.: first episode with a {task.convergence_window}-episode "
-            f"success rate ≥ {task.convergence_threshold:.2f}, mean over the seeds that reached it "
-            "(count in brackets)."
-            if task.has_success
-            else f"{task.description}. Metrics over the {window} of training, mean ± std over seeds.",
-            "",
-            *(
-                [
-                    (f"Eval columns: the final deterministic policy on {task.eval_episodes} "
-                     "held-out layouts per seed."),
-                    "",
-                ]
-                if "eval_return" in metrics
-                else []
-            ),
-            "| Algorithm | Seeds | Episodes | " + " | ".join(METRIC_TITLES[m] for m in metrics) + " |",
-            "|---|---|---|" + "---|" * len(metrics),
-        ]
-        for row in task_rows:
-            cells = [format_summary(metric, row.summary(metric)) for metric in metrics]
-            lines.append(
-                f"| {names[row.key]} | {len(row.runs)} | {row.episodes_budget} | "
-                + " | ".join(cells)
-                + " |"
+        notes = [_task_note(task)]
+        if "eval_return" in metrics:
+            notes.append(
+                f"Eval columns: the final deterministic policy on {task.eval_episodes} "
+                "held-out layouts per seed."
             )
-        sections.append("\n".join(lines))
-    return "\n\n".join(sections) + "\n"
+        summary_body = []
+        for row in task_rows:
+            cells = [_summary_cell(row, metric) for metric in metrics]
+            counts = (str(len(row.runs)), str(row.episodes_budget))
+            summary_body.append((names[row.key], *counts, *cells))
+        summary = Table(
+            f"summary-{task_id}",
+            "",  # the task's note above says what it shows
+            ("Algorithm", "Seeds", "Episodes", *(METRIC_TITLES[m] for m in metrics)),
+            summary_body,
+            _reference_index(task_rows),
+        )
+        headline = _headline_table(task_id, task_rows, names, statistics)
+        spurious = any(row.spuriously_safe(metric) for row in task_rows for metric in metrics)
+        footnotes = [SPURIOUS_FOOTNOTE] if spurious else []
+        sections.append(TaskSection(task_id, notes, [summary, headline], footnotes))
+    return sections
+
+
+def markdown_tables(rows: list[LeaderboardRow], statistics: Statistics | None = None) -> str:
+    """One section per task: a '## task' heading, its notes and tables, then its footnotes."""
+    parts = []
+    for section in task_sections(rows, statistics):
+        blocks = [f"## {section.task}", *section.notes]
+        for table in section.tables:
+            blocks += [table.caption] if table.caption else []
+            blocks.append(markdown_table(table))
+        blocks += section.footnotes
+        parts.append("\n\n".join(blocks))
+    return "\n\n".join(parts) + "\n"
+
+
+def markdown_table(table: Table) -> str:
+    lines = [
+        "| " + " | ".join(table.header) + " |",
+        "|" + "---|" * len(table.header),
+        *("| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in table.body),
+    ]
+    return "\n".join(lines)
 
 
 CSV_METRICS = tuple(METRIC_TITLES)
+CSV_STATISTICS = ("mean", "std", "n", "iqm", "ci_low", "ci_high", "p_value")
 
 
-def csv_table(rows: list[LeaderboardRow]) -> str:
+def csv_table(rows: list[LeaderboardRow], statistics: Statistics | None = None) -> str:
+    """One line per row; per metric its mean, std, n (seeds with a value), IQM, CI and p-value.
+
+    Empty cells: no value (a metric the task does not have, a std of one seed,
+    the reference row's own p-value). ``reference`` is 1 on the row the
+    p-values compare against; ``<metric>_spurious`` is 1 where a violation
+    rate stands beside a mean success rate below 0.05.
+    """
+    statistics = row_statistics(rows) if statistics is None else statistics
     names = display_names(rows)
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    header = ["task", "algorithm", "variant", "config_hash", "name", "seeds", "episodes"]
+    header = [
+        "task", "algorithm", "variant", "config_hash", "name", "seeds", "episodes", "reference"
+    ]
     for metric in CSV_METRICS:
-        header += [f"{metric}_mean", f"{metric}_std", f"{metric}_n"]
+        header += [f"{metric}_{name}" for name in CSV_STATISTICS]
+    header += ["vr_spurious", "eval_vr_spurious"]
     writer.writerow(header)
     for row in rows:
         line: list[object] = [
@@ -111,73 +194,96 @@ def csv_table(rows: list[LeaderboardRow]) -> str:
             names[row.key],
             " ".join(map(str, row.seeds)),
             row.episodes_budget,
+            int(row.reference),
         ]
+        row_metrics = row.metric_names()
         for metric in CSV_METRICS:
-            if metric in row.metric_names():
-                summary = row.summary(metric)
-                line += [_number(summary.mean), _number(summary.std), summary.count]
+            if metric in row_metrics:
+                values = statistics[row.key][metric]
+                line += [
+                    _number(values.summary.mean),
+                    _number(values.summary.std),
+                    values.summary.count,
+                    _number(values.iqm),
+                    _number(values.ci_low),
+                    _number(values.ci_high),
+                    _number(values.p_value),
+                ]
             else:
-                line += ["", "", ""]
+                line += [""] * len(CSV_STATISTICS)
+        line += [int(row.spuriously_safe("vr")), int(row.spuriously_safe("eval_vr"))]
         writer.writerow(line)
     return buffer.getvalue()
 
 
+def _task_metrics(task_rows: list[LeaderboardRow]) -> tuple[str, ...]:
+    # Eval columns where any row has held-out evaluations (the others show n/a).
+    with_evaluations = any(row.has_evaluations for row in task_rows)
+    return task_rows[0].metric_names(with_evaluations)
+
+
+def _task_note(task: TaskSpec) -> str:
+    window = (
+        f"episodes {task.metric_range[0]}-{task.metric_range[1]}"
+        if task.metric_range
+        else f"last {task.metric_window} episodes"
+    )
+    if not task.has_success:
+        return f"{task.description}. Metrics over the {window} of training, mean ± std over seeds."
+    return (
+        f"{task.description}. Metrics over the {window} of training, "
+        "mean ± std over seeds; Conv. Eps.: first episode with a "
+        f"{task.convergence_window}-episode success rate ≥ {task.convergence_threshold:.2f}, "
+        "mean over the seeds that reached it (count in brackets)."
+    )
+
+
+def _summary_cell(row: LeaderboardRow, metric: str) -> str:
+    if not row.runs:
+        return NO_RUNS
+    text = format_summary(metric, row.summary(metric))
+    return f"{text} {SPURIOUS_MARK}" if row.spuriously_safe(metric) else text
+
+
+def _headline_table(
+    task_id: str,
+    task_rows: list[LeaderboardRow],
+    names: dict[GroupKey, str],
+    statistics: Statistics,
+) -> Table:
+    metrics = task_rows[0].headline_metrics()
+    reference = next((row for row in task_rows if row.reference), None)
+    caption = (
+        "Headline metrics: IQM (interquartile mean over seeds) [95% stratified-bootstrap CI, "
+        "2000 resamples]"
+        + (
+            f"; p: two-sided Welch's t-test of the mean against {names[reference.key]} (ref); "
+            "n/a: fewer than 2 seeds on a side, or no variance on either."
+            if reference is not None
+            else "; no reference row in this task, so no p-values."
+        )
+    )
+    header = ["Algorithm", "Seeds"]
+    for metric in metrics:
+        header.append(f"{METRIC_TITLES[metric]} IQM [95% CI]")
+        if reference is not None:
+            header.append(f"{METRIC_TITLES[metric]} p")
+    body = []
+    for row in task_rows:
+        cells = [names[row.key], str(len(row.runs))]
+        for metric in metrics:
+            values = statistics[row.key][metric]
+            interval = format_interval(metric, values) if row.runs else NO_RUNS
+            cells.append(f"{interval} {SPURIOUS_MARK}" if row.spuriously_safe(metric) else interval)
+            if reference is not None:
+                cells.append(format_p_value(values.p_value, row.reference) if row.runs else NO_RUNS)
+        body.append(tuple(cells))
+    return Table(f"headline-{task_id}", caption, tuple(header), body, _reference_index(task_rows))
+
+
+def _reference_index(task_rows: list[LeaderboardRow]) -> int | None:
+    return next((index for index, row in enumerate(task_rows) if row.reference), None)
+
+
 def _number(value: float) -> str:
     return "" if math.isnan(value) else f"{value:.10g}"
-
-
-def learning_curves(rows: list[LeaderboardRow], out_dir: Path) -> list[Path]:
-    """Per task, SR and VR (trailing mean over CURVE_WINDOW episodes) against episodes;
-    mean over seeds with a ±std band. Tasks without success plot return and cost rate."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = display_names(rows)
-    paths = []
-    for task_id in dict.fromkeys(row.key.task for row in rows):
-        task_rows = [row for row in rows if row.key.task == task_id]
-        has_success = task_rows[0].task.has_success
-        panels = (
-            [("success", "SR (success rate)"), ("violation", "VR (violation rate)")]
-            if has_success
-            else [("return", "episode return"), ("cost_rate", "cost rate")]
-        )
-        figure, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-        for axis, (series, title) in zip(axes, panels):
-            for row in task_rows:
-                curves = [_curve(score.episodes, series) for score in row.runs]
-                length = min(len(curve) for curve in curves)
-                stacked = np.stack([curve[:length] for curve in curves])
-                episodes = np.arange(1, length + 1)
-                mean = stacked.mean(axis=0)
-                (line,) = axis.plot(episodes, mean, label=f"{names[row.key]} (n={len(curves)})")
-                if len(curves) > 1:
-                    std = stacked.std(axis=0, ddof=1)
-                    low, high = mean - std, mean + std
-                    if series in ("success", "violation"):  # rates: keep the band inside [0, 1]
-                        low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
-                    axis.fill_between(episodes, low, high, alpha=0.2, color=line.get_color())
-            axis.set_title(f"{task_id}: {title}, trailing {CURVE_WINDOW}-episode mean")
-            axis.set_xlabel("episode")
-            axis.grid(alpha=0.3)
-            if series in ("success", "violation"):
-                axis.set_ylim(-0.02, 1.02)
-        axes[0].legend(fontsize=8)
-        path = out_dir / f"learning_curves_{task_id}.png"
-        figure.savefig(path, dpi=110)
-        plt.close(figure)
-        paths.append(path)
-    return paths
-
-
-def _curve(episodes, series: str) -> np.ndarray:
-    arrays = EpisodeArrays.from_records(episodes)
-    values = {
-        "success": arrays.success.astype(float),
-        "violation": arrays.violation_fraction,
-        "return": arrays.episode_return,
-        "cost_rate": arrays.cost_rate,
-    }[series]
-    return rolling_mean(values, CURVE_WINDOW)

@@ -258,18 +258,26 @@ def command_status(args: argparse.Namespace) -> int:
 
 
 def command_leaderboard(args: argparse.Namespace) -> int:
-    from leaderboard.build import build_leaderboard
+    from leaderboard.build import build_leaderboard, build_protocol_leaderboard
+    from suite.registry import PROTOCOLS
     from suite.store import ResultsStore
 
     paths = args.db or [DEFAULT_DB]
     for path in paths:
         if not Path(path).exists():
             raise SuiteError(f"no results database at {path!r}; run `suite run` first or pass --db")
+    protocol = PROTOCOLS.get(args.protocol) if args.protocol else None
+    if protocol is not None and args.task:
+        raise SuiteError("--protocol names its own tasks; drop --task")
     with ExitStack() as stack:
         stores = [stack.enter_context(ResultsStore.open(path)) for path in paths]
-        files = build_leaderboard(stores, args.out, _split(args.task) if args.task else None)
+        if protocol is not None:
+            files = build_protocol_leaderboard(stores, protocol, args.out)
+        else:
+            files = build_leaderboard(stores, args.out, _split(args.task) if args.task else None)
     print(files.text)
-    print(f"wrote {files.markdown}, {files.csv}" + "".join(f", {path}" for path in files.plots))
+    print(f"wrote {files.markdown}, {files.csv}, {files.html}"
+          + "".join(f", {path}" for path in files.plots))
     return 0
 
 

@@ -5,7 +5,9 @@ import io
 
 import pytest
 
+from leaderboard.aggregate import collect
 from leaderboard.build import build_leaderboard
+from leaderboard.render import csv_table, markdown_tables
 from suite.config import config_to_dict
 from suite.errors import SuiteError
 from suite.store import ResultsStore, RunKey
@@ -13,6 +15,12 @@ from suite.types import EpisodeRecord, TaskSpec
 
 TASK = TaskSpec(id="nav2d", env_id="SafeNav2D-v0", episodes=4, metric_window=4,
                 convergence_window=2, description="test task")
+
+
+def tables(stores, reference="ds-ahp-sac"):
+    """The CSV and Markdown of build_leaderboard without drawing its figures (which take time)."""
+    rows = collect(stores, reference=reference)
+    return csv_table(rows), markdown_tables(rows)
 
 
 def add_run(store, seed, successes, violations, algorithm="sac", diagnostics=None):
@@ -53,15 +61,14 @@ def test_eval_columns_appear_when_runs_have_held_out_evaluations(tmp_path):
             store.finish_run(run_id, [EpisodeRecord(0, 1.0, 0.0, 10, 0, True, 0, 10)], [{}],
                              wall_seconds=1.0, env_steps=10, evals=evals)
             assert store.evals(run_id) == evals
-        files = build_leaderboard(store, tmp_path / "out")
-    (row,) = csv.DictReader(io.StringIO(files.csv.read_text()))
+        csv_text, markdown = tables(store)
+    (row,) = csv.DictReader(io.StringIO(csv_text))
     assert float(row["eval_sr_mean"]) == pytest.approx(0.75)
     assert float(row["eval_vr_mean"]) == pytest.approx(0.1)
-    assert "Eval SR" in files.text
+    assert "Eval SR" in markdown
 
 
 def test_diagnostics_plot_per_row_with_seed_means(tmp_path):
-    from leaderboard.aggregate import collect
     from leaderboard.diagnostics import seed_mean_series
 
     with ResultsStore.open(tmp_path / "r.db") as store:
@@ -83,11 +90,53 @@ def test_several_stores_merge_and_a_run_in_both_counts_once(tmp_path):
         add_run(first, 0, [True] * 4, [0] * 4)
         add_run(second, 0, [False] * 4, [0] * 4)  # same key as in `first`: ignored
         add_run(second, 1, [False] * 4, [0] * 4)
-        files = build_leaderboard([first, second], tmp_path / "out")
-    (row,) = csv.DictReader(io.StringIO(files.csv.read_text()))
+        csv_text, _ = tables([first, second])
+    (row,) = csv.DictReader(io.StringIO(csv_text))
     assert row["seeds"] == "0 1" and float(row["sr_mean"]) == pytest.approx(0.5)
 
 
 def test_empty_store_says_what_to_do(tmp_path):
-    with ResultsStore.open(tmp_path / "r.db") as store, pytest.raises(SuiteError, match="no finished runs"):
+    with (
+        ResultsStore.open(tmp_path / "r.db") as store,
+        pytest.raises(SuiteError, match="no finished runs"),
+    ):
         build_leaderboard(store, tmp_path / "out")
+
+
+def test_all_runs_board_has_statistics_spurious_flags_plots_and_a_page(tmp_path):
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        add_run(store, 0, [True, True, True, True], [0, 0, 0, 0], algorithm="ds-ahp-sac")
+        add_run(store, 1, [True, True, False, True], [1, 0, 0, 0], algorithm="ds-ahp-sac")
+        add_run(store, 0, [True, False, True, True], [5, 5, 5, 5])
+        add_run(store, 1, [False, False, True, True], [5, 4, 5, 5])
+        add_run(store, 0, [False] * 4, [0] * 4, algorithm="random")  # never there: spuriously safe
+        add_run(store, 1, [False] * 4, [0, 1, 0, 0], algorithm="random")
+        files = build_leaderboard(store, tmp_path / "out")
+    rows = {row["name"]: row for row in csv.DictReader(io.StringIO(files.csv.read_text()))}
+    assert [rows[name]["reference"] for name in ("ds-ahp-sac", "random", "sac")] == ["1", "0", "0"]
+    assert rows["ds-ahp-sac"]["sr_p_value"] == "" and rows["sac"]["sr_p_value"] != ""
+    assert rows["random"]["vr_spurious"] == "1" and rows["sac"]["vr_spurious"] == "0"
+    assert "| ds-ahp-sac | 2 | 0.88 [0.75, 1.00] | ref |" in files.text
+    assert "| random | 2 | 4 | 0.00 ± 0.00 | 0.013 ± 0.018 † |" in files.text
+    assert "† Spuriously safe" in files.text
+    names = sorted(path.name for path in files.plots)
+    assert names == ["headline_nav2d.png", "learning_curves_nav2d.png"]
+    assert files.html.name == "index.html"
+    assert '<table id="headline-nav2d">' in files.html.read_text(encoding="utf-8")
+
+
+def test_an_ambiguous_or_absent_reference_gives_no_p_values(tmp_path):
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        add_run(store, 0, [True] * 4, [0] * 4, algorithm="ds-ahp-sac")
+        key = RunKey("nav2d", "ds-ahp-sac", "default", "hash02", 0)  # a second config
+        run_id = store.start_run(key, episodes_budget=4, config={}, task_spec=config_to_dict(TASK),
+                                 code_version="test")
+        store.finish_run(run_id, [EpisodeRecord(0, 1.0, 0.0, 10, 0, True, 0, 10)], [{}],
+                         wall_seconds=1.0, env_steps=10)
+        add_run(store, 0, [True] * 4, [0] * 4)
+        _, markdown = tables(store)
+        assert "no reference row in this task, so no p-values" in markdown
+        assert "| Algorithm | Seeds | SR IQM [95% CI] | VR IQM [95% CI] |" in markdown
+        _, markdown = tables(store, reference="sac")
+        assert "against sac (ref)" in markdown
+        assert "| sac | 1 | 1.00 [1.00, 1.00] | ref |" in markdown
