@@ -193,7 +193,11 @@ def command_run(args: argparse.Namespace) -> int:
     )
     executor = make_executor(args, options)
     start = time.monotonic()
-    with ResultsStore.open(args.db) as store, RunProgress() as progress:
+    with ExitStack() as stack:
+        if hasattr(executor, "close"):  # a Ray instance the executor started goes with it
+            stack.callback(executor.close)
+        store = stack.enter_context(ResultsStore.open(args.db))
+        progress = stack.enter_context(RunProgress())
         try:
             summary = run_jobs(
                 resolved, store, executor, progress, checkpoint_dir=checkpoint_dir, version=version
@@ -219,6 +223,9 @@ def make_executor(args: argparse.Namespace, options):
     if args.backend == "ray":
         from suite.ray_executor import RayExecutor
 
+        if args.address and args.workers:
+            raise SuiteError("--workers sizes a local Ray instance; a cluster's size is its own: "
+                             "drop --workers or --address")
         return RayExecutor(address=args.address, options=options, num_cpus=args.workers)
     if args.address:
         raise SuiteError("--address is for the Ray backend: add --backend ray")

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import envs  # noqa: F401  (registers SafeNav2D-v0)
+from algos.common.ahp import ahp_weights
 from algos.common.buffers import ReplayBuffer
 from algos.common.lagrange import LagrangeMultiplier, lagrange_update
 from algos.common.networks import frozen_parameters
@@ -598,7 +599,11 @@ def test_update_is_empty_before_warmup():
 
 def test_registered_variants_are_config_overrides():
     entry = ALGORITHMS.get("ds-ahp-sac")
-    assert entry.variant_names() == ["default", "no-ahp", "no-ds", "static-ahp"]
+    assert entry.variant_names() == [
+        "default", "lam-max-0.3", "lam-max-0.5", "lam-max-0.9", "matrix-mild", "matrix-strong",
+        "no-ahp", "no-ds", "static-ahp",
+    ]
+    assert build_config(DSAHPSACConfig, entry.variant_overrides("lam-max-0.3")).lam_max == 0.3
     assert (
         build_config(DSAHPSACConfig, entry.variant_overrides("no-ds")).critic
         == "single-stream-lagrangian"
@@ -611,6 +616,20 @@ def test_registered_variants_are_config_overrides():
         build_config(DSAHPSACConfig, entry.variant_overrides("static-ahp")).static_criteria is True
     )
     assert entry.load() is DSAHPSAC
+
+
+def test_matrix_variants_keep_the_ordering_and_are_consistent():
+    """The `matrix` protocol's judgements: SPEC's tier ordering D > C > A > B, CR < 0.1
+    (the config refuses worse), one milder and one stronger than SPEC's A_u1."""
+    entry = ALGORITHMS.get("ds-ahp-sac")
+    weights = {}
+    for variant in ("matrix-mild", "default", "matrix-strong"):
+        config = build_config(DSAHPSACConfig, entry.variant_overrides(variant))
+        result = ahp_weights(config.comparison_matrix)
+        assert result.cr < 0.1
+        assert list(np.argsort(-result.weights)) == [3, 2, 0, 1]  # D, C, A, B
+        weights[variant] = result.weights
+    assert weights["matrix-mild"][3] < weights["default"][3] < weights["matrix-strong"][3]
 
 
 def test_config_refuses_bad_matrices_with_the_cr():
