@@ -10,6 +10,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from algos.random_policy import RandomPolicy
 from suite.cli import main
@@ -46,7 +47,10 @@ def _done_runs(db) -> dict[int, float]:
         return {}
 
 
-def test_sigkilled_grid_rerun_finishes_only_what_is_missing(tmp_path):
+@pytest.mark.parametrize("signal_number", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_killed_grid_rerun_finishes_only_what_is_missing(tmp_path, signal_number):
+    """SIGKILL: a crash or an OOM kill; SIGINT: Ctrl-C, sent to the whole process group
+    as a terminal does."""
     db = tmp_path / "grid.db"
     command = [sys.executable, "-m", "suite.cli", *GRID, "--db", str(db)]
     # Its own session, so the kill reaches the pool's workers too, as a crash would.
@@ -57,6 +61,9 @@ def test_sigkilled_grid_rerun_finishes_only_what_is_missing(tmp_path):
         while not _done_runs(db) and time.monotonic() < deadline and process.poll() is None:
             time.sleep(0.1)
         finished_before_kill = _done_runs(db)
+        if signal_number == signal.SIGINT:
+            os.killpg(process.pid, signal.SIGINT)
+            assert process.wait(timeout=60) == 130  # it said how to resume, and left
     finally:
         _kill(process)
     assert 1 <= len(finished_before_kill) < 4, "the grid must be killed part-way"
