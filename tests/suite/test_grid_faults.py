@@ -30,6 +30,21 @@ GRID = ["run", "--task", "nav2d", "--algo", "sac", "--seeds", SEEDS, "--episodes
         "--set", "critic_hidden=[16]", "--checkpoint-every", "1", "--workers", "2"]
 
 
+# `suite` with SIGINT handled as Python's default: a shell's background job (CI may be
+# one) inherits SIGINT ignored, and Python then never raises KeyboardInterrupt.
+SUITE = [sys.executable, "-c", (
+    "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler);"
+    " sys.argv[0] = 'suite'; runpy.run_module('suite.cli', run_name='__main__')"
+)]
+
+
+def _start(command: list[str]) -> subprocess.Popen:
+    """The grid in its own session, so a signal to its group reaches the pool's workers."""
+    return subprocess.Popen(
+        command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+
+
 def _kill(process: subprocess.Popen) -> None:
     try:
         os.killpg(process.pid, signal.SIGKILL)
@@ -52,10 +67,8 @@ def test_killed_grid_rerun_finishes_only_what_is_missing(tmp_path, signal_number
     """SIGKILL: a crash or an OOM kill; SIGINT: Ctrl-C, sent to the whole process group
     as a terminal does."""
     db = tmp_path / "grid.db"
-    command = [sys.executable, "-m", "suite.cli", *GRID, "--db", str(db)]
-    # Its own session, so the kill reaches the pool's workers too, as a crash would.
-    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    command = [*SUITE, *GRID, "--db", str(db)]
+    process = _start(command)
     try:
         deadline = time.monotonic() + 240
         while not _done_runs(db) and time.monotonic() < deadline and process.poll() is None:
@@ -92,9 +105,8 @@ def test_a_resumed_grid_job_matches_the_uninterrupted_job(tmp_path):
     job = resolve(Job("nav2d", "sac", 0, episodes=EPISODES, overrides=(
         ("warmup_steps", 64), ("batch_size", 32), ("actor_hidden", (16,)),
         ("critic_hidden", (16,)))))
-    command = [sys.executable, "-m", "suite.cli", *argv]
-    process = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    command = [*SUITE, *argv]
+    process = _start(command)
     checkpoint_summary = None
     try:
         deadline = time.monotonic() + 240
