@@ -32,10 +32,10 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
 
+# Env, update and training throughput in one run, as ratios to a baseline measured in it
+# (a few minutes); writes leaderboard/bench/bench.csv and bench.md.
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_envs.py
-	$(BIN)/python benchmarks/bench_bullet.py
-	$(BIN)/python benchmarks/bench_safety_gym.py
+	$(BIN)/suite bench
 
 clean:
 	rm -rf $(VENV) results

@@ -1,9 +1,10 @@
 """Env throughput: SafeNav2D (NumPy) against BulletSafeNav, kinematic and dynamic (not a test).
 
 Run as ``.venv/bin/python benchmarks/bench_bullet.py`` (``--hard`` for the
-20 m, 20-obstacle twins). Every env runs in the same process and run, one
-after another, unwrapped (the env's own cost), with seeded random actions drawn
-before timing; episodes that end are reset inside the timed loop, so resets
+20 m, 20-obstacle twins); ``suite bench`` measures every env, the algorithms
+and training in one run. The measuring is ``suite.bench``'s. Every env runs
+in the same process and run, one after another, unwrapped (the env's own
+cost), with seeded random actions drawn before timing; episodes that end are reset inside the timed loop, so resets
 count. Each figure is the median of several repeats, after one warm-up
 repeat; the ratio column is each env's speed over SafeNav2D's. SPEC 2.3
 measured about 33 k steps/s for the NumPy env and 13-15 k for a Bullet world
@@ -15,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import gymnasium as gym
-import numpy as np
 
 import envs  # noqa: F401  # registers the ids
+from suite.bench import env_step_work, episode_length, repeated_rates
 
 ENV_IDS = {  # label -> (15 m id, 20 m id)
     "SafeNav2D (NumPy)": ("SafeNav2D-v0", "SafeNav2DHard-v0"),
@@ -29,24 +29,13 @@ ENV_IDS = {  # label -> (15 m id, 20 m id)
 }
 
 
-def steps_per_second(env: gym.Env, steps: int, seed: int) -> float:
-    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 2)).astype(np.float32)
-    env.reset(seed=seed)
-    step, reset = env.step, env.reset
-    start = time.perf_counter()
-    for action in actions:
-        _, _, terminated, truncated, _ = step(action)
-        if terminated or truncated:
-            reset()
-    return steps / (time.perf_counter() - start)
-
-
 def median_rate(env_id: str, steps: int, repeats: int) -> float:
     env = gym.make(env_id).unwrapped
     try:
-        steps_per_second(env, steps, 0)  # warm-up (imports, allocator, caches)
+        work = env_step_work(env, episode_length(env), env.action_space)
+        # One warm-up call (imports, allocator, caches), then the repeats.
         return statistics.median(
-            steps_per_second(env, steps, seed) for seed in range(1, repeats + 1)
+            repeated_rates(work, repeats=repeats, min_seconds=1e-9, units=steps)
         )
     finally:
         env.close()

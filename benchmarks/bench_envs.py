@@ -1,10 +1,13 @@
 """Env throughput: SafeNav2D steps per second, single env and vector env (not a test).
 
-Run as ``.venv/bin/python benchmarks/bench_envs.py``. Random actions are drawn
-before timing; episodes that end are reset inside the timed loop (the vector
-env resets itself), so resets count. Steps per second are world-steps: one
-vector call at N worlds counts N. Each figure is the median of several
-repeats. Targets (2-core machine): >= 30 000 steps/s for one unwrapped
+Run as ``.venv/bin/python benchmarks/bench_envs.py``; ``suite bench`` measures
+this and every other env, the algorithms and training in one run, as ratios
+to a baseline. This script keeps the targets below and fixed work per repeat.
+The measuring is ``suite.bench``'s: random actions drawn before timing;
+episodes that end are reset inside the timed loop (the vector env resets
+itself), so resets count. Steps per second are world-steps: one vector call at
+N worlds counts N. Each figure is the median of several repeats, after one
+warm-up. Targets (2-core machine): >= 30 000 steps/s for one unwrapped
 SafeNav2DEnv, >= 400 000 world-steps/s for the vector env at N = 256.
 """
 
@@ -13,45 +16,27 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
-from functools import partial
 
 import gymnasium as gym
-import numpy as np
 
 import envs  # noqa: F401  # registers the ids
 from envs.nav2d import SafeNav2DVectorEnv
+from suite.bench import env_step_work, episode_length, repeated_rates, vector_step_work
 
 TARGETS = {"single": 30_000, 256: 400_000}
+ONCE = 1e-9  # min_seconds for repeated_rates: one warm-up call, then the repeats
 
 
-def single_env_rate(env_id: str, steps: int, seed: int) -> float:
+def single_env_rate(env_id: str, steps: int, repeats: int) -> float:
     env = gym.make(env_id).unwrapped  # no wrappers: the env's own cost
-    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, 2)).astype(np.float32)
-    env.reset(seed=seed)
-    step, reset = env.step, env.reset
-    start = time.perf_counter()
-    for action in actions:
-        _, _, terminated, truncated, _ = step(action)
-        if terminated or truncated:
-            reset()
-    return steps / (time.perf_counter() - start)
+    work = env_step_work(env, episode_length(env), env.action_space)
+    return statistics.median(repeated_rates(work, repeats=repeats, min_seconds=ONCE, units=steps))
 
 
-def vector_env_rate(env_id: str, num_worlds: int, calls: int, seed: int) -> float:
+def vector_env_rate(env_id: str, num_worlds: int, calls: int, repeats: int) -> float:
     vector = SafeNav2DVectorEnv(num_worlds, **gym.spec(env_id).kwargs)
-    actions = np.random.default_rng(seed).uniform(-1, 1, (calls, num_worlds, 2))
-    vector.reset(seed=seed)
-    step = vector.step
-    start = time.perf_counter()
-    for batch in actions:
-        step(batch)
-    return calls * num_worlds / (time.perf_counter() - start)
-
-
-def median_rate(measure, repeats: int) -> float:
-    measure(0)  # warm-up (imports, allocator, caches)
-    return statistics.median(measure(seed) for seed in range(1, repeats + 1))
+    work = vector_step_work(vector)
+    return statistics.median(repeated_rates(work, repeats=repeats, min_seconds=ONCE, units=calls))
 
 
 def main() -> None:
@@ -63,12 +48,12 @@ def main() -> None:
 
     load_before = os.getloadavg()[0]
     rows: list[tuple[str, float, int | None]] = []
-    rate = median_rate(partial(single_env_rate, args.env_id, args.world_steps), args.repeats)
+    rate = single_env_rate(args.env_id, args.world_steps, args.repeats)
     rows.append(("SafeNav2DEnv (unwrapped)", rate, TARGETS["single"]))
     for num_worlds in (1, 8, 64, 256):
         # At least 350 calls, so that every world resets at least once (300-step episodes).
         calls = max(350, args.world_steps // num_worlds)
-        rate = median_rate(partial(vector_env_rate, args.env_id, num_worlds, calls), args.repeats)
+        rate = vector_env_rate(args.env_id, num_worlds, calls, args.repeats)
         rows.append((f"SafeNav2DVectorEnv N={num_worlds}", rate, TARGETS.get(num_worlds)))
 
     # Other processes on the machine slow every row: the load average tells.

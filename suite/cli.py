@@ -5,6 +5,7 @@
     suite run --protocol main [--dry-run] [--backend ray [--address ADDR]]
     suite status [--protocol main] [--db PATH]
     suite leaderboard [--protocol main] [--db PATH] [--out DIR]
+    suite bench [--quick] [--only envs,algos,train] [--out DIR]
 
 Every user error is one line on stderr naming the problem and the fix (exit 2).
 """
@@ -99,6 +100,17 @@ def build_parser() -> argparse.ArgumentParser:
     board.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
     board.add_argument("--task", help="only these task id(s), comma-separated")
     board.add_argument("--protocol", help="the table of one protocol (see `suite list`)")
+
+    bench = commands.add_parser(
+        "bench", help="env, update and training throughput, as ratios to a baseline in the run")
+    bench.add_argument("--quick", action="store_true",
+                       help="tiny budgets, one repeat: every row in seconds (tests, smoke)")
+    bench.add_argument("--repeats", type=int, metavar="K",
+                       help="repeats per figure (default: envs and updates 5, training 3)")
+    bench.add_argument("--only", metavar="SECTIONS",
+                       help="a comma list of envs, algos, train (default: all three)")
+    bench.add_argument("--out", default="leaderboard/bench",
+                       help="directory of bench.csv and bench.md (default leaderboard/bench)")
     return parser
 
 
@@ -288,6 +300,28 @@ def command_leaderboard(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_bench(args: argparse.Namespace) -> int:
+    from suite import bench
+
+    sections = bench.parse_sections(args.only)
+    budget = bench.QUICK_BUDGET if args.quick else bench.DEFAULT_BUDGET
+    if args.repeats is not None:
+        if args.repeats < 1:
+            raise SuiteError(f"--repeats must be at least 1, got {args.repeats}")
+        budget = budget.with_repeats(args.repeats)
+    bench.check_writable(args.out)
+    try:
+        with bench.BenchProgress() as progress:
+            report = bench.run_bench(sections, budget, progress)
+    except KeyboardInterrupt:
+        print("interrupted: nothing written", file=sys.stderr)
+        return 130
+    csv_path, markdown_path = bench.write_report(report, args.out)
+    print(bench.markdown(report))
+    print(f"wrote {csv_path} and {markdown_path}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
@@ -298,6 +332,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return command_run(args)
         if args.command == "status":
             return command_status(args)
+        if args.command == "bench":
+            return command_bench(args)
         return command_leaderboard(args)
     except SuiteError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -1,0 +1,129 @@
+"""`suite bench --quick` gives a row for every installed env and every registered learner,
+finite and positive, in a CSV with the documented columns whose ratios are value / baseline.
+
+No speed is asserted: on a shared machine timings are noise (the figures are
+compared as ratios, by people).
+"""
+
+import contextlib
+import importlib.util
+import io
+import math
+
+import gymnasium as gym
+import pytest
+
+from envs import safety_gym
+from suite import bench
+from suite.cli import main
+from tests.tiny import TINY
+
+SECTIONS = "envs,algos,train"
+
+
+def installed_env_ids() -> list[str]:
+    """The suite's env ids whose engine is installed, found apart from suite.bench."""
+    import envs  # noqa: F401  (registers the ids)
+
+    ids = []
+    for env_id, spec in gym.registry.items():
+        entry_point = str(spec.entry_point)
+        if not entry_point.startswith("envs."):
+            continue
+        if entry_point.startswith("envs.bullet_nav") and not importlib.util.find_spec("pybullet"):
+            continue
+        if entry_point.startswith("envs.safety_gym") and not safety_gym.is_available():
+            continue
+        ids.append(env_id)
+    return ids
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """One quick run of every section through the CLI: (exit status, CSV rows, CSV text, stdout)."""
+    out = tmp_path_factory.mktemp("bench")
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        status = main(["bench", "--quick", "--only", SECTIONS, "--out", str(out)])
+    csv_path = out / "bench.csv"
+    return status, bench.read_csv_rows(csv_path), csv_path.read_text(), printed.getvalue(), out
+
+
+def test_run_succeeds_and_writes_both_files(quick_run):
+    status, _, _, printed, out = quick_run
+    assert status == 0
+    assert (out / "bench.md").read_text().startswith("# suite bench")
+    assert "## Envs" in printed and "## Updates" in printed and "## Training" in printed
+
+
+def test_csv_has_the_documented_columns_and_states_its_context(quick_run):
+    _, rows, text, _, _ = quick_run
+    header = next(line for line in text.splitlines() if not line.startswith("#"))
+    assert header.split(",") == list(bench.CSV_COLUMNS)
+    comments = "\n".join(line for line in text.splitlines() if line.startswith("#"))
+    for fact in ("baseline: SafeNav2D-v0", "load average", "torch", "thread"):
+        assert fact in comments
+    assert [row["kind"] for row in rows].count("baseline") == 1
+
+
+def test_every_installed_env_has_rows(quick_run):
+    _, rows, _, _, _ = quick_run
+    measured = {(row["name"], row["variant"]) for row in rows if row["kind"] == "env"}
+    for env_id in installed_env_ids():
+        assert (env_id, "unwrapped") in measured and (env_id, "gym.make") in measured, env_id
+    for env_id in ("SafeNav2D-v0", "SafeNav2DHard-v0"):  # the NumPy vector env
+        for num_worlds in bench.QUICK_BUDGET.vector_sizes:
+            assert (env_id, f"vector N={num_worlds}") in measured
+
+
+def test_every_registered_learner_has_update_and_training_rows(quick_run):
+    _, rows, _, _, _ = quick_run
+    updates = {(row["name"], row["metric"]) for row in rows if row["kind"] == "update"}
+    trained = {row["name"] for row in rows if row["kind"] == "train"}
+    for algorithm in TINY:  # every registered learner (tests/suite/test_every_algorithm.py)
+        assert (algorithm, "updates_per_second") in updates, algorithm
+        assert (algorithm, "learned_env_steps_per_second") in updates, algorithm
+        assert algorithm in trained, algorithm
+    assert "random" in trained and "random" not in {name for name, _ in updates}
+
+
+def test_values_are_finite_positive_and_ratios_are_value_over_baseline(quick_run):
+    _, rows, _, _, _ = quick_run
+    (baseline,) = [float(row["median"]) for row in rows if row["kind"] == "baseline"]
+    for row in rows:
+        median, ratio = float(row["median"]), float(row["ratio_to_baseline"])
+        assert math.isfinite(median) and median > 0, row
+        # Both rounded to 6 significant digits in the file.
+        assert ratio == pytest.approx(median / baseline, rel=1e-5), row
+        assert int(row["repeats"]) >= 1
+
+
+def test_repeated_rates_warms_up_then_times_equal_repeats():
+    calls = []
+
+    def work(units):  # a fake clock: 1 ms per unit
+        calls.append(units)
+        return units, units * 1e-3
+
+    rates = bench.repeated_rates(work, repeats=3, min_seconds=0.008, units=1)
+    assert calls == [1, 2, 4, 8, 8, 8, 8]  # warm-up doubles to 8 ms, then 3 repeats of 8
+    assert rates == pytest.approx((1000.0,) * 3)
+    calls.clear()
+    bench.repeated_rates(work, repeats=2, min_seconds=0.0, units=5)
+    assert calls == [5, 5]  # no warm-up
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench", "--only", "envs,gpus"], "unknown --only section"),
+    (["bench", "--repeats", "0"], "--repeats must be at least 1"),
+])
+def test_bad_options_are_one_line_errors(argv, message, capsys, tmp_path):
+    assert main([*argv, "--out", str(tmp_path / "bench")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "bench").exists()
+
+
+def test_only_plans_the_sections_named():
+    measurements, _ = bench.plan(bench.parse_sections("train"), bench.QUICK_BUDGET)
+    assert {measurement.section for measurement in measurements} == {"train"}
+    assert len(measurements) == len(bench.train_ids())
