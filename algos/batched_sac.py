@@ -1,0 +1,328 @@
+"""Seed-batched SAC update, SPEC 4.1: the gradient step of K SAC runs at once.
+
+The equations are :mod:`algos.sac`'s (4.1a)-(4.1e), applied to every member
+k = 1..K of an ensemble (:mod:`algos.common.ensemble`) with its own mini-batch,
+its own temperature alpha_k and its own noise stream; expectations are batch
+means within a member, and the optimised objective is the sum over members,
+
+    (4.1a)  y_k        = r_k + gamma (1 - done_k) (min_i Q_targ,k^i(s'_k, a'_k) - alpha_k log pi_k(a'_k|s'_k))
+    (4.1b)  L_Q        = sum_k sum_i MSE(Q_k^i(s_k, a_k), y_k)
+    (4.1c)  L_pi       = sum_k E[alpha_k log pi_k(a~_k|s_k) - min_i Q_k^i(s_k, a~_k)]
+    (4.1d)  L_alpha    = sum_k E[-log_alpha_k (log pi_k(a~_k|s_k) + H_target)]
+    (4.1e)  theta_targ,k <- (1 - tau) theta_targ,k + tau theta_k
+
+Since member k's parameters enter only its own term, d L / d theta_k =
+d L_k / d theta_k, and Adam is elementwise, so each member takes exactly the
+step its unbatched run would take on the same batch and noise (to float32
+rounding). The order within a step is SAC's: critics, then the actor through
+the updated critics, then alpha, then the targets.
+
+This module is the learner only (networks, optimisers, one gradient step);
+acting, replay and the training loop of a batched run sit on top of it.
+
+**Speed** (one gradient step at the SPEC defaults on nav2d's dims: obs 23,
+act 2, actor [128, 128], critics [64, 64], batch 256; one thread; medians of
+thread CPU time over 400 interleaved repeats on a shared 2-core Xeon;
+``pytest -m slow -s tests/algos/test_batched_sac.py`` prints them):
+K = 1 through :mod:`algos.sac` 4.6 ms; K = 5 here 8.5 ms (1.8-1.9x); the
+plain batched version (default Adam, ReLU out of place, alpha by autograd,
+gradients set to None) 10.1 ms (2.1-2.2x). What bought the difference:
+``fused=True`` Adam (about -0.9 ms), in-place ReLU (-0.7 ms), gradients zeroed
+in place (-0.3 ms), alpha's closed-form gradient (-0.25 ms), one ``cat`` of the
+expanded critic input (-0.2 ms), and, process-wide,
+:func:`algos.common.ensemble.keep_freed_memory` (-0.1 to -0.9 ms). About half
+of the remaining step is the batched products themselves. ``torch.compile``
+of the MLPs was slower (39 s to compile, then 2x the step: the actor pass
+toggles ``requires_grad`` on the critics, which recompiles) and is not used.
+The same code at K = 1 takes 3.1 ms, so part of the 1.8x is the faster
+optimiser and activations, which an unbatched SAC could adopt too.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from algos.common.buffers import Batch
+from algos.common.ensemble import (
+    BatchedQEnsemble,
+    BatchedSquashedGaussianActor,
+    build_members,
+    polyak_update_,
+)
+from algos.common.networks import SquashedGaussianActor, TwinQ, frozen_parameters, target_copy
+from algos.common.seeding import derive_seed, torch_generator
+from algos.sac import SACConfig, soft_critic_target
+from suite.errors import SuiteError
+
+# ---------------------------------------------------------------------------
+# Loss maths, per member (pure functions; K = members, B = batch, H = heads)
+# ---------------------------------------------------------------------------
+
+
+def member_soft_critic_targets(
+    reward: torch.Tensor,
+    done: torch.Tensor,
+    next_q: torch.Tensor,
+    next_log_prob: torch.Tensor,
+    *,
+    gamma: float,
+    alpha: torch.Tensor,
+) -> torch.Tensor:
+    """(4.1a) per member: reward, done, next_log_prob (K, B); next_q (K, 2, B); alpha (K,) -> (K, B).
+
+    ``next_q`` holds the target twin at (s', a'); call under ``torch.no_grad()``.
+    """
+    return soft_critic_target(
+        reward, done, next_q[:, 0], next_q[:, 1], next_log_prob, gamma=gamma, alpha=alpha[:, None]
+    )
+
+
+def member_critic_losses(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(4.1b) sum_i MSE(Q^i, y) per member: q (K, H, B), target (K, B) detached -> (K,)."""
+    return (q - target.unsqueeze(1)).square().mean(dim=-1).sum(dim=-1)
+
+
+def member_actor_losses(
+    log_prob: torch.Tensor, q: torch.Tensor, alpha: torch.Tensor
+) -> torch.Tensor:
+    """(4.1c) per member: log_prob (K, B), q (K, 2, B) at a~, alpha (K,) -> (K,)."""
+    min_q = torch.minimum(q[:, 0], q[:, 1])  # (K, B)
+    return (alpha[:, None] * log_prob - min_q).mean(dim=-1)
+
+
+def member_temperature_losses(
+    log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float
+) -> torch.Tensor:
+    """(4.1d) per member: log_alpha (K,), log_prob (K, B) detached -> (K,)."""
+    return -(log_alpha[:, None] * (log_prob + target_entropy)).mean(dim=-1)
+
+
+def member_temperature_gradients(log_prob: torch.Tensor, target_entropy: float) -> torch.Tensor:
+    """d(sum_k L_alpha,k)/d log_alpha of (4.1d) in closed form: -(E[log pi] + H_target), (K,).
+
+    (4.1d) is linear in log_alpha, so its gradient needs no graph; setting it
+    directly skips an autograd pass per step.
+    """
+    return -(log_prob + target_entropy).mean(dim=-1)
+
+
+# ---------------------------------------------------------------------------
+# Batches with a member axis
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MemberBatch:
+    """One mini-batch per member, stacked: float32 tensors with a leading member axis K."""
+
+    obs: torch.Tensor  # (K, B, obs_dim)
+    action: torch.Tensor  # (K, B, act_dim)
+    reward: torch.Tensor  # (K, B)
+    cost: torch.Tensor  # (K, B)
+    next_obs: torch.Tensor  # (K, B, obs_dim)
+    terminated: torch.Tensor  # (K, B)
+    truncated: torch.Tensor  # (K, B)
+
+    @property
+    def done(self) -> torch.Tensor:
+        """The bootstrap mask: terminated only (a truncated step bootstraps), (K, B)."""
+        return self.terminated
+
+    @classmethod
+    def stack(cls, batches: Sequence[Batch]) -> MemberBatch:
+        """Member k's batch is ``batches[k]`` (all of one size)."""
+        if not batches:
+            raise SuiteError("MemberBatch.stack needs at least one batch")
+        return cls(
+            obs=torch.stack([batch.obs for batch in batches]),
+            action=torch.stack([batch.action for batch in batches]),
+            reward=torch.stack([batch.reward for batch in batches]),
+            cost=torch.stack([batch.cost for batch in batches]),
+            next_obs=torch.stack([batch.next_obs for batch in batches]),
+            terminated=torch.stack([batch.terminated for batch in batches]),
+            truncated=torch.stack([batch.truncated for batch in batches]),
+        )
+
+
+# ---------------------------------------------------------------------------
+# The learner
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MemberStreams:
+    """The random streams an unbatched SAC draws from its rng, in its order."""
+
+    network_seed: int
+    act_generator: torch.Generator
+    update_generator: torch.Generator
+    sample_rng: np.random.Generator
+
+
+def sac_member_streams(rng: np.random.Generator) -> MemberStreams:
+    """Draw from ``rng`` exactly what ``SAC.__init__`` draws, in the same order.
+
+    So a member built from the rng of seed s has the unbatched run's network
+    initialisation, action noise, update noise and replay-sampling streams.
+    """
+    network_seed = derive_seed(rng)
+    act_generator = torch_generator(derive_seed(rng))
+    update_generator = torch_generator(derive_seed(rng))
+    sample_rng = np.random.default_rng(derive_seed(rng))
+    return MemberStreams(network_seed, act_generator, update_generator, sample_rng)
+
+
+class BatchedSACLearner:
+    """K SAC learners (SPEC 4.1) as one ensemble: networks, optimisers, the gradient step.
+
+    Member k is initialised as ``SAC`` initialises from ``network_seeds[k]``
+    (the actor, then the twin Q, under ``torch_seeded``) and draws its update
+    noise from ``update_generators[k]``.
+    """
+
+    def __init__(
+        self,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        config: SACConfig,
+        network_seeds: Sequence[int],
+        update_generators: Sequence[torch.Generator],
+    ) -> None:
+        if len(network_seeds) != len(update_generators) or not network_seeds:
+            raise SuiteError(
+                "a batched learner needs one network seed and one generator per member"
+            )
+        self.config = config
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.members = len(network_seeds)
+        self.update_generators = list(update_generators)
+
+        def build() -> tuple[SquashedGaussianActor, TwinQ]:
+            # SAC.__init__'s construction order: the actor, then the twin Q.
+            actor = SquashedGaussianActor(
+                obs_dim,
+                act_dim,
+                config.actor_hidden,
+                config.activation,
+                config.log_std_min,
+                config.log_std_max,
+            )
+            return actor, TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)
+
+        unbatched = build_members(network_seeds, build)
+        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in unbatched])
+        self.critic = BatchedQEnsemble.from_twin_qs(
+            [[critic] for _, critic in unbatched],
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            activation=config.activation,
+        )
+        self.critic_target = target_copy(self.critic)
+        self._critic_parameters = list(self.critic.parameters())
+        self._target_parameters = list(self.critic_target.parameters())
+        # One Adam per network over the stacked tensors is K independent Adams
+        # (elementwise; see algos.common.ensemble). ``fused`` runs each step as
+        # one kernel (3-4x faster than the default per-tensor loop on CPU); it
+        # agrees with the default to float32 rounding, not bit for bit.
+        self.actor_optimizer = torch.optim.Adam(
+            self.actor.parameters(), lr=config.actor_lr, fused=True
+        )
+        self.critic_optimizer = torch.optim.Adam(
+            self._critic_parameters, lr=config.critic_lr, fused=True
+        )
+
+        # alpha_k = exp(log_alpha[k]); Adam over the (K,) tensor is K scalar Adams.
+        initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
+        self.log_alpha = torch.full(
+            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
+        )
+        self.alpha_optimizer = (
+            torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)
+            if config.autotune_alpha
+            else None
+        )
+        self.target_entropy = (
+            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
+        )
+        self.gradient_updates = 0
+
+    @classmethod
+    def from_rngs(
+        cls, *, obs_dim: int, act_dim: int, config: SACConfig, rngs: Sequence[np.random.Generator]
+    ) -> tuple[BatchedSACLearner, list[MemberStreams]]:
+        """A learner whose member k is the SAC built with ``rng=rngs[k]``, and the members' streams."""
+        streams = [sac_member_streams(rng) for rng in rngs]
+        learner = cls(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            config=config,
+            network_seeds=[stream.network_seed for stream in streams],
+            update_generators=[stream.update_generator for stream in streams],
+        )
+        return learner, streams
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """alpha per member, detached, (K,)."""
+        return self.log_alpha.detach().exp()
+
+    def gradient_step(self, batch: MemberBatch) -> dict[str, torch.Tensor]:
+        """One SAC gradient step for every member; diagnostics are detached (K,) tensors.
+
+        Gradients are zeroed in place (``set_to_none=False``): the buffers are
+        reused from step to step instead of reallocated.
+        """
+        config = self.config
+        alpha = self.alpha  # (K,) fixed for this step
+
+        # (4.1a-b) critics
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample(
+                batch.next_obs, generators=self.update_generators
+            )  # (K, B, act_dim), (K, B)
+            next_q = self.critic_target(batch.next_obs, next_action)  # (K, 2, B)
+            target = member_soft_critic_targets(
+                batch.reward, batch.done, next_q, next_log_prob, gamma=config.gamma, alpha=alpha
+            )  # (K, B)
+        q = self.critic(batch.obs, batch.action)  # (K, 2, B)
+        loss_critic = member_critic_losses(q, target)  # (K,)
+        self.critic_optimizer.zero_grad(set_to_none=False)
+        loss_critic.sum().backward()
+        self.critic_optimizer.step()
+
+        # (4.1c) actor, through the updated critics (their weights frozen here)
+        with frozen_parameters(self.critic):
+            action, log_prob = self.actor.sample(batch.obs, generators=self.update_generators)
+            q_pi = self.critic(batch.obs, action)  # (K, 2, B)
+            loss_actor = member_actor_losses(log_prob, q_pi, alpha)  # (K,)
+            self.actor_optimizer.zero_grad(set_to_none=False)
+            loss_actor.sum().backward()
+            self.actor_optimizer.step()
+
+        # (4.1d) temperature, by its closed-form gradient; (4.1e) targets
+        log_prob = log_prob.detach()  # (K, B)
+        diagnostics = {}
+        if self.alpha_optimizer is not None:
+            diagnostics["alpha_loss"] = member_temperature_losses(
+                self.log_alpha.detach(), log_prob, self.target_entropy
+            )  # (K,) before the step, as SAC reports it
+            self.log_alpha.grad = member_temperature_gradients(log_prob, self.target_entropy)
+            self.alpha_optimizer.step()
+        polyak_update_(self._target_parameters, self._critic_parameters, config.tau)
+        self.gradient_updates += 1
+
+        diagnostics.update(
+            critic_loss=loss_critic.detach(),
+            actor_loss=loss_actor.detach(),
+            alpha=alpha,
+            entropy=-log_prob.mean(dim=-1),
+            q_mean=q.detach().mean(dim=(1, 2)),
+        )
+        return diagnostics
