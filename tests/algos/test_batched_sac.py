@@ -43,14 +43,6 @@ SMALL = {
 }
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _spaces(obs_dim=OBS_DIM, act_dim=ACT_DIM):
     return (
         gym.spaces.Box(-1.0, 1.0, (obs_dim,), np.float32),

@@ -18,14 +18,6 @@ from algos.common.conjugate_gradient import (
 from algos.common.policies import GaussianPolicy, gaussian_kl, policy_kl
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _random_spd(size: int, rng: np.random.Generator, condition: float = 50.0) -> np.ndarray:
     """A symmetric positive-definite matrix with eigenvalues in [1, condition]."""
     basis, _ = np.linalg.qr(rng.normal(size=(size, size)))

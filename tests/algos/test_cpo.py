@@ -31,14 +31,6 @@ from tests.probe_envs import TradeoffBanditEnv
 DELTA = 0.5  # x.x / 2 <= 0.5: with H = I the trust region is the unit disc
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _t(*values: float) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float64)
 

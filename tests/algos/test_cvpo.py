@@ -94,14 +94,6 @@ DIAGNOSTIC_KEYS = {
 }
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _cvpo(env: gym.Env, seed: int = 0, task: TaskSpec = TASK, **overrides) -> CVPO:
     return CVPO(
         observation_space=env.observation_space,

@@ -85,14 +85,6 @@ DIAGNOSTIC_KEYS = {
 SAFETY_KEYS = {"safe_critic_loss", "q_safe_mean"}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _agent(env: gym.Env, seed: int = 0, task: TaskSpec = TASK, **overrides) -> DSAHPSAC:
     return DSAHPSAC(
         observation_space=env.observation_space,

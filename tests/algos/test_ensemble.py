@@ -32,14 +32,6 @@ SEEDS = (3, 1, 4)  # K = 3 members
 ATOL = 1e-6
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _sac_members(seeds=SEEDS, actor_hidden=(16, 16), critic_hidden=(8, 8), activation="relu"):
     """SAC's construction, per seed: the actor, then the twin Q, under torch_seeded."""
     return build_members(

@@ -24,15 +24,6 @@ from algos.common.networks import (
 from algos.common.seeding import derive_seed, torch_generator, torch_seeded
 from suite.errors import SuiteError
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 # -- mlp ----------------------------------------------------------------------
 
 

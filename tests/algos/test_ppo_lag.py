@@ -30,15 +30,6 @@ from suite.rollout import train
 from suite.types import TaskSpec, Transition
 from tests.probe_envs import ChainEnv, TradeoffBanditEnv, constant_cost_env
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 TINY = {
     "actor_hidden": (16,),
     "value_hidden": (16,),

@@ -55,14 +55,6 @@ FAST = {
 NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _sac(env: gym.Env, seed: int = 0, **overrides) -> SAC:
     config = SACConfig(**{**FAST, **overrides})
     return SAC(

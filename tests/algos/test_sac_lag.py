@@ -66,14 +66,6 @@ COMMON_KEYS = {"lam", "critic_loss", "actor_loss", "alpha", "entropy", "q_mean",
 COST_KEYS = {"cost_critic_loss", "q_cost_mean"}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def _agent(env: gym.Env, seed: int = 0, task: TaskSpec = TASK, **overrides) -> SACLagrangian:
     return SACLagrangian(
         observation_space=env.observation_space,
