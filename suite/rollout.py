@@ -156,7 +156,7 @@ def _run_episode(
     counts: dict[str, int] = {}
     while True:
         action = np.asarray(algorithm.act(obs, deterministic=not learn), dtype=np.float32)
-        _check_action(action, env.action_space, type(algorithm).__name__, steps_before + length)
+        check_action(action, env.action_space, type(algorithm).__name__, steps_before + length)
         next_obs, reward, terminated, truncated, info = env.step(action)
         if "cost" not in info:
             # A missing cost silently read as 0 is a classic safe-RL bug: refuse it.
@@ -210,7 +210,7 @@ def _run_episode(
             return finished[0], diagnostics, obs
 
 
-def _check_action(action: np.ndarray, space: gym.Space, who: str, step: int) -> None:
+def check_action(action: np.ndarray, space: gym.Space, who: str, step: int) -> None:
     shape = getattr(space, "shape", None)
     if shape is not None and action.shape != shape:
         raise InvalidActionError(
