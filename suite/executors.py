@@ -61,6 +61,8 @@ class LocalExecutor:
     def run(
         self, jobs: list[Job], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]:
+        if not jobs:  # everything was done already
+            return
         if self.workers == 1 or len(jobs) == 1:
             yield from self._run_inline(jobs, on_episode)
         else:

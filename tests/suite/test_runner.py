@@ -69,6 +69,14 @@ def test_cli_run_then_rerun_skips_and_leaderboard_reads_it(tmp_path, capsys):
     assert (out / "leaderboard.md").exists() and (out / "learning_curves_nav2d.png").exists()
 
 
+def test_rerun_of_a_finished_grid_on_the_pool_runs_nothing(tmp_path, capsys):
+    argv = ["run", "--task", "nav2d", "--algo", "random", "--seeds", "0-1", "--episodes", "1",
+            "--db", str(tmp_path / "r.db"), "--workers", "2"]
+    assert main(argv) == 0
+    assert main(argv) == 0  # the pool gets no jobs at all
+    assert "0 run(s) finished, 2 already done" in capsys.readouterr().out
+
+
 def test_nan_action_fails_the_run_cleanly(tmp_path):
     with ResultsStore.open(tmp_path / "r.db") as store:
         resolved = [resolve(Job("nav2d", "nan-policy", 0, episodes=2))]
