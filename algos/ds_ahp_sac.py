@@ -73,6 +73,7 @@ from algos.common.networks import (
     TwinQ,
     frozen_parameters,
     optimizer_step,
+    parameter_list,
     soft_update,
     target_copy,
 )
@@ -429,6 +430,15 @@ class DSAHPSAC:
         self.safe_critic_target = (
             None if self.safe_critic is None else target_copy(self.safe_critic)
         )
+        # Listed once for every gradient step's freeze and polyak updates (see
+        # networks.Parameters); load_state_dict copies into these same tensors.
+        # One list per stream, the navigation stream first.
+        self._critic_parameters = [parameter_list(critic) for critic in self._critics()]
+        self._target_parameters = [
+            parameter_list(target)
+            for target in (self.nav_critic_target, self.safe_critic_target)
+            if target is not None
+        ]
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
         # One Adam over both streams: Adam is elementwise, so this is the same as
         # one optimiser per stream, and (4.2c) is one loss.
@@ -507,14 +517,17 @@ class DSAHPSAC:
 
     def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
         """An env action: tanh(mean) if ``deterministic``, uniform during warm-up, else pi(.|s)."""
+        # inference_mode, not no_grad: acting never needs autograd's bookkeeping.
         if deterministic:
-            with torch.no_grad():
+            with torch.inference_mode():
                 unit = self.actor.deterministic(self._obs_tensor(obs))[0].numpy()
         elif self.env_steps < self.config.warmup_steps:
             unit = self._rng.uniform(-1.0, 1.0, size=self.act_dim)
         else:
-            with torch.no_grad():
-                action, _ = self.actor.sample(self._obs_tensor(obs), generator=self._act_generator)
+            with torch.inference_mode():
+                action = self.actor.sample_action(
+                    self._obs_tensor(obs), generator=self._act_generator
+                )
             unit = action[0].numpy()
         return self.action_scale.to_env(unit)
 
@@ -644,15 +657,14 @@ class DSAHPSAC:
         self.replay.update_td_errors(drawn.tiers, losses.td_error)
 
         # (4.2d) actor, through the updated critics (their weights frozen here)
-        with frozen_parameters(*self._critics()):
+        with frozen_parameters(*self._critic_parameters):
             loss_actor, log_prob = self.policy_loss(batch.obs, alpha=alpha, lam=lam)
             optimizer_step(self.actor_optimizer, loss_actor)
 
         # (4.2e) temperature, (4.2f) targets
         loss_alpha = self.temperature.update(log_prob)
-        soft_update(self.nav_critic_target, self.nav_critic, config.tau)
-        if self.safe_critic is not None:
-            soft_update(self.safe_critic_target, self.safe_critic, config.tau)
+        for target, online in zip(self._target_parameters, self._critic_parameters, strict=True):
+            soft_update(target, online, config.tau)  # navigation, then safety
         if self.multiplier is not None and config.multiplier_cost == "batch":
             self.multiplier.update(float(batch.cost.mean()))
         self.gradient_updates += 1

@@ -48,6 +48,7 @@ from algos.common.networks import (
     TwinQ,
     frozen_parameters,
     optimizer_step,
+    parameter_list,
     soft_update,
     target_copy,
 )
@@ -257,6 +258,10 @@ class SAC:
             )
             self.critic = TwinQ(self.obs_dim, self.act_dim, config.critic_hidden, config.activation)
         self.critic_target = target_copy(self.critic)
+        # Listed once for every gradient step's freeze and polyak update (see
+        # networks.Parameters); load_state_dict copies into these same tensors.
+        self._critic_parameters = parameter_list(self.critic)
+        self._critic_target_parameters = parameter_list(self.critic_target)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
         target_entropy = (
@@ -279,14 +284,17 @@ class SAC:
 
     def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
         """An env action: tanh(mean) if ``deterministic``, uniform during warm-up, else pi(.|s)."""
+        # inference_mode, not no_grad: acting never needs autograd's bookkeeping.
         if deterministic:
-            with torch.no_grad():
+            with torch.inference_mode():
                 unit = self.actor.deterministic(self._obs_tensor(obs))[0].numpy()
         elif self.env_steps < self.config.warmup_steps:
             unit = self._rng.uniform(-1.0, 1.0, size=self.act_dim)
         else:
-            with torch.no_grad():
-                action, _ = self.actor.sample(self._obs_tensor(obs), generator=self._act_generator)
+            with torch.inference_mode():
+                action = self.actor.sample_action(
+                    self._obs_tensor(obs), generator=self._act_generator
+                )
             unit = action[0].numpy()
         return self.action_scale.to_env(unit)
 
@@ -341,7 +349,7 @@ class SAC:
         optimizer_step(self.critic_optimizer, loss_critic)
 
         # (4.1c) actor, through the updated critics (their weights frozen here)
-        with frozen_parameters(self.critic):
+        with frozen_parameters(self._critic_parameters):
             action, log_prob = self.actor.sample(batch.obs, generator=self._update_generator)
             q1_pi, q2_pi = self.critic(batch.obs, action)  # (B,) each
             loss_actor = actor_loss(log_prob, q1_pi, q2_pi, alpha)
@@ -349,7 +357,7 @@ class SAC:
 
         # (4.1d) temperature, (4.1e) targets
         loss_alpha = self.temperature.update(log_prob)
-        soft_update(self.critic_target, self.critic, config.tau)
+        soft_update(self._critic_target_parameters, self._critic_parameters, config.tau)
         self.gradient_updates += 1
 
         diagnostics = {

@@ -371,14 +371,17 @@ class SACLagrangian:
 
     def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
         """An env action: tanh(mean) if ``deterministic``, uniform during warm-up, else pi(.|s)."""
+        # inference_mode, not no_grad: acting never needs autograd's bookkeeping.
         if deterministic:
-            with torch.no_grad():
+            with torch.inference_mode():
                 unit = self.actor.deterministic(self._obs_tensor(obs))[0].numpy()
         elif self.env_steps < self.config.warmup_steps:
             unit = self._rng.uniform(-1.0, 1.0, size=self.act_dim)
         else:
-            with torch.no_grad():
-                action, _ = self.actor.sample(self._obs_tensor(obs), generator=self._act_generator)
+            with torch.inference_mode():
+                action = self.actor.sample_action(
+                    self._obs_tensor(obs), generator=self._act_generator
+                )
             unit = action[0].numpy()
         return self.action_scale.to_env(unit)
 

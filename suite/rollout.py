@@ -154,9 +154,11 @@ def _run_episode(
     success = False
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
+    # Looked up once: through gym.make's wrappers action_space is a property chain.
+    action_space, who = env.action_space, type(algorithm).__name__
     while True:
         action = np.asarray(algorithm.act(obs, deterministic=not learn), dtype=np.float32)
-        check_action(action, env.action_space, type(algorithm).__name__, steps_before + length)
+        check_action(action, action_space, who, steps_before + length)
         next_obs, reward, terminated, truncated, info = env.step(action)
         if "cost" not in info:
             # A missing cost silently read as 0 is a classic safe-RL bug: refuse it.
@@ -217,7 +219,7 @@ def check_action(action: np.ndarray, space: gym.Space, who: str, step: int) -> N
             f"{who} returned an action of shape {action.shape} at step {step}; "
             f"the env expects shape {shape}"
         )
-    if not np.all(np.isfinite(action)):
+    if not np.isfinite(action).all():  # the method: np.all's dispatch costs more than the check
         raise InvalidActionError(
             f"{who} returned a non-finite action {action.tolist()} at step {step}; "
             "its networks have probably diverged: check its losses, or lower the learning rate"

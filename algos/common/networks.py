@@ -152,10 +152,24 @@ class SquashedGaussianActor(nn.Module):
         The noise comes from ``generator`` (never the global RNG). Returns the
         action (B, act_dim) and log pi(a|s) (B,); gradients flow through both.
         """
+        noise, log_std, pre_tanh = self._perturbed(obs, generator)
+        return torch.tanh(pre_tanh), squashed_gaussian_log_prob(noise, log_std, pre_tanh)
+
+    def sample_action(self, obs: torch.Tensor, *, generator: torch.Generator) -> torch.Tensor:
+        """The action of :meth:`sample` alone, (B, act_dim): the same noise draw and
+        the same bits, without the log-prob, which acting does not use (it took
+        about 40% of the time of one action on nav2d)."""
+        _, _, pre_tanh = self._perturbed(obs, generator)
+        return torch.tanh(pre_tanh)
+
+    def _perturbed(
+        self, obs: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """noise ~ N(0, I) from ``generator``, log_std and u = mean + std * noise, (B, act_dim) each."""
         mean, log_std = self(obs)
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         pre_tanh = mean + log_std.exp() * noise  # (B, act_dim)
-        return torch.tanh(pre_tanh), squashed_gaussian_log_prob(noise, log_std, pre_tanh)
+        return noise, log_std, pre_tanh
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action tanh(mean), (B, act_dim)."""
@@ -190,13 +204,28 @@ def target_copy(network: nn.Module) -> nn.Module:
     return target
 
 
+# A module, or its parameters listed once: walking a module's parameters costs
+# ~14 us for a TwinQ, which a gradient step would otherwise pay at each use.
+Parameters = nn.Module | Sequence[torch.Tensor]
+
+
+def parameter_list(parameters: Parameters) -> list[torch.Tensor]:
+    """The parameters of a module, or the given tensors, as a list."""
+    if isinstance(parameters, nn.Module):
+        return list(parameters.parameters())
+    return list(parameters)
+
+
 @torch.no_grad()
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+def soft_update(target: Parameters, source: Parameters, tau: float) -> None:
     """Polyak update of the parameters: target <- (1 - tau) * target + tau * source."""
-    for target_parameter, source_parameter in zip(
-        target.parameters(), source.parameters(), strict=True
-    ):
-        target_parameter.mul_(1.0 - tau).add_(source_parameter, alpha=tau)
+    targets, sources = parameter_list(target), parameter_list(source)
+    if len(targets) != len(sources):
+        raise ValueError(f"target has {len(targets)} parameters, source {len(sources)}")
+    # The same mul_ then add_ on each tensor as a loop over them (on CPU the
+    # foreach ops are that loop, in C++), without a Python call per tensor.
+    torch._foreach_mul_(targets, 1.0 - tau)
+    torch._foreach_add_(targets, sources, alpha=tau)
 
 
 @torch.no_grad()
@@ -209,7 +238,7 @@ def hard_update(target: nn.Module, source: nn.Module) -> None:
 
 
 @contextmanager
-def frozen_parameters(*modules: nn.Module) -> Iterator[None]:
+def frozen_parameters(*modules: Parameters) -> Iterator[None]:
     """Turn off gradients for the modules' parameters inside the block.
 
     Used for the actor step: the actor loss goes through the critic, whose
@@ -218,7 +247,7 @@ def frozen_parameters(*modules: nn.Module) -> Iterator[None]:
     saved = [
         (parameter, parameter.requires_grad)
         for module in modules
-        for parameter in module.parameters()
+        for parameter in parameter_list(module)
     ]
     for parameter, _ in saved:
         parameter.requires_grad_(False)
@@ -230,8 +259,12 @@ def frozen_parameters(*modules: nn.Module) -> Iterator[None]:
 
 
 def optimizer_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-    """zero_grad, backward, step."""
-    optimizer.zero_grad(set_to_none=True)
+    """zero_grad (gradients set to None), backward, step."""
+    # What zero_grad(set_to_none=True) does, without its profiler annotation:
+    # that costs ~8 us a call, nearly all of it, and a SAC step makes three.
+    for group in optimizer.param_groups:
+        for parameter in group["params"]:
+            parameter.grad = None
     loss.backward()
     optimizer.step()
 

@@ -70,7 +70,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from algos.common.buffers import Batch, ReplayBuffer, concatenate_batches
+from algos.common.buffers import Batch, ReplayBuffer, gather_batch
 from algos.common.schedules import beta_weights
 from suite.types import Transition
 
@@ -353,20 +353,18 @@ class TieredReplay:
             self.weights, self.betas = self.compute_weights(progress)
         self.draws += 1
         counts = rng.multinomial(int(batch_size), self.weights)  # (4,)
-        batches, tiers = [], []
-        for tier, count in enumerate(counts):
-            if count == 0:
-                continue
-            indices = self.buffers[tier].sample_indices(int(count), rng)
-            batches.append(self.buffers[tier].batch(indices))
-            tiers.append(np.full(int(count), tier, dtype=np.int64))
-        tier_index = np.concatenate(tiers)  # (B,)
+        parts = [
+            (buffer, buffer.sample_indices(int(count), rng))
+            for buffer, count in zip(self.buffers, counts, strict=True)
+            if count > 0
+        ]
+        tier_index = np.repeat(np.arange(NUM_TIERS, dtype=np.int64), counts)  # (B,)
         weights = None
         if self.use_importance_weights:
             weights = torch.from_numpy(
                 importance_weights(tier_index, self.weights, self.sizes, self.importance_exponent)
             ).float()
-        return TieredBatch(concatenate_batches(batches), tier_index, weights)
+        return TieredBatch(gather_batch(parts), tier_index, weights)
 
     def update_td_errors(self, tiers: np.ndarray, td_errors: np.ndarray) -> None:
         """Move each sampled tier's EMA towards the mean |TD error| of its rows; (B,) each."""

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from algos.common.buffers import Batch, ReplayBuffer, concatenate_batches
+from algos.common.buffers import Batch, ReplayBuffer, concatenate_batches, gather_batch
 from suite.types import Transition
 
 
@@ -97,6 +97,21 @@ def test_batches_from_several_buffers_concatenate_in_order():
     assert batch.obs.shape == (5, 3) and batch.action.shape == (5, 2)
     with pytest.raises(ValueError):
         concatenate_batches([])
+
+
+def test_gather_batch_equals_concatenated_batches_bit_for_bit():
+    # The tiered replay gathers its mini-batch in one pass; the tensors are the same.
+    tier_a, tier_b, tier_c = _filled(7), _filled(4, capacity=5), _filled(2)
+    parts = [(tier_a, np.array([6, 0, 3, 3])), (tier_b, np.array([1])), (tier_c, np.array([1, 0]))]
+    gathered = gather_batch(parts)
+    joined = concatenate_batches([buffer.batch(indices) for buffer, indices in parts])
+    for name in ("obs", "action", "reward", "cost", "next_obs", "terminated", "truncated"):
+        a, b = getattr(gathered, name), getattr(joined, name)
+        assert a.dtype == b.dtype == torch.float32 and torch.equal(a, b), name
+    single = gather_batch(parts[:1])
+    assert torch.equal(single.obs, tier_a.batch(parts[0][1]).obs)
+    with pytest.raises(ValueError):
+        gather_batch([])
 
 
 def test_state_dict_round_trip_continues_identically():

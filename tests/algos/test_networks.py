@@ -16,6 +16,7 @@ from algos.common.networks import (
     frozen_parameters,
     hard_update,
     mlp,
+    parameter_list,
     soft_update,
     squashed_gaussian_log_prob,
     tanh_log_abs_det_jacobian,
@@ -140,6 +141,19 @@ def test_actor_sample_is_reproducible_bounded_and_consistent():
     np.testing.assert_allclose(log_prob_1.detach().numpy(), recomputed.detach().numpy(), atol=1e-3)
 
 
+def test_sample_action_is_the_action_of_sample_bit_for_bit():
+    # Acting uses sample_action: the same noise draw, the same bits, no log-prob.
+    actor = _actor()
+    obs = torch.randn(16, 3, generator=torch_generator(1))
+    generator_1, generator_2 = torch_generator(7), torch_generator(7)
+    for _ in range(3):
+        action, _ = actor.sample(obs, generator=generator_1)
+        with torch.inference_mode():
+            alone = actor.sample_action(obs, generator=generator_2)
+        assert torch.equal(action, alone)
+    assert torch.equal(generator_1.get_state(), generator_2.get_state())
+
+
 def test_actor_sample_is_reparameterised():
     actor = _actor()
     action, log_prob = actor.sample(torch.zeros(8, 3), generator=torch_generator(0))
@@ -218,6 +232,26 @@ def test_soft_update_exact_values():
     assert torch.equal(target.weight, source.weight) and torch.equal(target.bias, source.bias)
 
 
+def test_soft_update_on_parameter_lists_equals_the_per_tensor_update():
+    with torch_seeded(0):
+        source = TwinQ(3, 2, (8, 8))
+    by_module, by_list, reference = target_copy(source), target_copy(source), target_copy(source)
+    with torch.no_grad():
+        for parameter in source.parameters():
+            parameter.add_(torch.randn(parameter.shape, generator=torch_generator(3)))
+    targets, sources = parameter_list(by_list), parameter_list(source)
+    for _ in range(5):
+        soft_update(by_module, source, tau=0.005)
+        soft_update(targets, sources, tau=0.005)
+        with torch.no_grad():
+            for target, online in zip(reference.parameters(), source.parameters()):
+                target.mul_(1.0 - 0.005).add_(online, alpha=0.005)
+    for a, b, c in zip(by_module.parameters(), by_list.parameters(), reference.parameters()):
+        assert torch.equal(a, c) and torch.equal(b, c)
+    with pytest.raises(ValueError):
+        soft_update(targets[:-1], sources, tau=0.005)
+
+
 def test_target_copy_is_frozen_and_independent_and_hard_update_copies():
     with torch_seeded(0):
         source = TwinQ(2, 1, (4,))
@@ -236,6 +270,9 @@ def test_frozen_parameters_restores_requires_grad():
     network = nn.Linear(2, 1)
     network.bias.requires_grad_(False)
     with frozen_parameters(network):
+        assert not any(p.requires_grad for p in network.parameters())
+    assert network.weight.requires_grad and not network.bias.requires_grad
+    with frozen_parameters(parameter_list(network)):  # a listed module alike
         assert not any(p.requires_grad for p in network.parameters())
     assert network.weight.requires_grad and not network.bias.requires_grad
 
