@@ -73,8 +73,8 @@ from algos.common.buffers import Batch, ReplayBuffer
 from algos.common.ensemble import keep_freed_memory
 from algos.common.networks import ActionScale, SquashedGaussianActor
 from algos.sac import SAC, SACConfig
-from suite.errors import InvalidActionError, SuiteError
-from suite.rollout import check_action, evaluate
+from suite.errors import SuiteError
+from suite.rollout import EpisodeTally, check_action, evaluate, step_cost
 from suite.runner import Job, JobResult, ResolvedJob, make_env, resolve
 from suite.seeding import RunSeeds, run_seeds
 from suite.types import EpisodeRecord, Transition
@@ -171,21 +171,13 @@ class _Member:
     final_actor: SquashedGaussianActor | None = None
     wall_seconds: float = 0.0
     last_batch: Batch | None = None
-    # The episode in progress.
-    episode_return: float = 0.0
-    episode_cost: float = 0.0
-    length: int = 0
-    violation_steps: int = 0
-    collisions: int = 0
-    success: bool = False
+    tally: EpisodeTally = field(default_factory=EpisodeTally)  # the episode in progress
     sums: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
 
     def start_episode(self, obs: np.ndarray) -> None:
         self.obs = obs
-        self.episode_return = self.episode_cost = 0.0
-        self.length = self.violation_steps = self.collisions = 0
-        self.success = False
+        self.tally = EpisodeTally()
         self.sums, self.counts = {}, {}
 
 
@@ -308,43 +300,17 @@ def _train_lockstep(
             action = np.asarray(action_scale.to_env(units[k]), dtype=np.float32)
             check_action(action, member.env.action_space, "SAC", member.env_steps)
             next_obs, reward, terminated, truncated, info = member.env.step(action)
-            if "cost" not in info:
-                # As rollout: a missing cost silently read as 0 is refused.
-                env = member.env
-                raise InvalidActionError(
-                    f"env {env.spec.id if env.spec else env!r} returned no info['cost']; "
-                    "wrap it with an adapter that reports the safety cost"
-                )
-            cost = float(info["cost"])
-            member.length += 1
+            cost = step_cost(member.env, info)
+            member.tally.add(reward, cost, info)
             if (
                 max_episode_steps is not None
-                and member.length >= max_episode_steps
+                and member.tally.length >= max_episode_steps
                 and not terminated
             ):
                 truncated = True
-            member.episode_return += float(reward)
-            member.episode_cost += cost
-            member.violation_steps += cost > 0.0
-            member.collisions += bool(info.get("collision", False))
-            member.success = member.success or bool(info.get("goal_reached", False))
             member.env_steps += 1
             if terminated or truncated:
-                ended.append(
-                    (
-                        k,
-                        EpisodeRecord(
-                            episode=len(member.episodes),
-                            episode_return=member.episode_return,
-                            episode_cost=member.episode_cost,
-                            length=member.length,
-                            violation_steps=member.violation_steps,
-                            success=member.success,
-                            collisions=member.collisions,
-                            total_steps=member.env_steps,
-                        ),
-                    )
-                )
+                ended.append((k, member.tally.record(len(member.episodes), member.env_steps)))
             # As SAC.observe: the action is stored in the unit box.
             stored = action if action_scale.is_unit else action_scale.to_unit(action)
             member.buffer.add(

@@ -149,47 +149,23 @@ def _run_episode(
     *,
     learn: bool,
 ) -> tuple[EpisodeRecord, dict[str, float], np.ndarray]:
-    episode_return = episode_cost = 0.0
-    length = violation_steps = collisions = 0
-    success = False
+    tally = EpisodeTally()
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
     # Looked up once: through gym.make's wrappers action_space is a property chain.
     action_space, who = env.action_space, type(algorithm).__name__
     while True:
         action = np.asarray(algorithm.act(obs, deterministic=not learn), dtype=np.float32)
-        check_action(action, action_space, who, steps_before + length)
+        check_action(action, action_space, who, steps_before + tally.length)
         next_obs, reward, terminated, truncated, info = env.step(action)
-        if "cost" not in info:
-            # A missing cost silently read as 0 is a classic safe-RL bug: refuse it.
-            raise InvalidActionError(
-                f"env {env.spec.id if env.spec else env!r} returned no info['cost']; "
-                "wrap it with an adapter that reports the safety cost"
-            )
-        cost = float(info["cost"])
-        length += 1
-        if max_episode_steps is not None and length >= max_episode_steps and not terminated:
+        cost = step_cost(env, info)
+        tally.add(reward, cost, info)
+        if max_episode_steps is not None and tally.length >= max_episode_steps and not terminated:
             truncated = True
-        episode_return += float(reward)
-        episode_cost += cost
-        violation_steps += cost > 0.0
-        collisions += bool(info.get("collision", False))
-        success = success or bool(info.get("goal_reached", False))
 
         finished: list[EpisodeRecord] = []
         if terminated or truncated:
-            finished.append(
-                EpisodeRecord(
-                    episode=episode,
-                    episode_return=episode_return,
-                    episode_cost=episode_cost,
-                    length=length,
-                    violation_steps=violation_steps,
-                    success=success,
-                    collisions=collisions,
-                    total_steps=steps_before + length,
-                )
-            )
+            finished.append(tally.record(episode, steps_before + tally.length))
         if learn:
             algorithm.observe(
                 Transition(
@@ -210,6 +186,49 @@ def _run_episode(
         if finished:
             diagnostics = {key: sums[key] / counts[key] for key in sums}
             return finished[0], diagnostics, obs
+
+
+@dataclass
+class EpisodeTally:
+    """The running sums of one episode, as every training loop records it."""
+
+    episode_return: float = 0.0
+    episode_cost: float = 0.0
+    length: int = 0
+    violation_steps: int = 0
+    collisions: int = 0
+    success: bool = False
+
+    def add(self, reward: float, cost: float, info: dict[str, Any]) -> None:
+        self.length += 1
+        self.episode_return += float(reward)
+        self.episode_cost += cost
+        self.violation_steps += cost > 0.0
+        self.collisions += bool(info.get("collision", False))
+        self.success = self.success or bool(info.get("goal_reached", False))
+
+    def record(self, episode: int, total_steps: int) -> EpisodeRecord:
+        return EpisodeRecord(
+            episode=episode,
+            episode_return=self.episode_return,
+            episode_cost=self.episode_cost,
+            length=self.length,
+            violation_steps=self.violation_steps,
+            success=self.success,
+            collisions=self.collisions,
+            total_steps=total_steps,
+        )
+
+
+def step_cost(env: gym.Env, info: dict[str, Any]) -> float:
+    """``info["cost"]`` as a float; a missing cost silently read as 0 is a classic
+    safe-RL bug, so it is refused."""
+    if "cost" not in info:
+        raise InvalidActionError(
+            f"env {env.spec.id if env.spec else env!r} returned no info['cost']; "
+            "wrap it with an adapter that reports the safety cost"
+        )
+    return float(info["cost"])
 
 
 def check_action(action: np.ndarray, space: gym.Space, who: str, step: int) -> None:
