@@ -1,0 +1,77 @@
+"""The protocols of SPEC 5 expand to the grids the SPEC lists, and their jobs are the
+same jobs (same run keys) as those `suite run --task/--algo` makes."""
+
+import pytest
+
+from suite.cli import main
+from suite.registry import PROTOCOLS
+from suite.runner import Job, resolve
+from tasks.protocols import Entry, ProtocolSpec
+
+MAIN_ALGORITHMS = ["ds-ahp-sac", "sac", "sac-lag", "sac-lag-single", "ppo-lag", "cpo", "cvpo"]
+# id -> (tasks, entries as labels, seeds): SPEC 5's table.
+EXPECTED = {
+    "main": (["nav2d"], MAIN_ALGORITHMS, [0, 1, 2, 3, 4]),
+    "ablation": (["nav2d"], ["ds-ahp-sac", "ds-ahp-sac/no-ds", "ds-ahp-sac/no-ahp",
+                             "ds-ahp-sac/static-ahp"], [0, 1, 2, 3, 4]),
+    "lambda": (["nav2d"], ["ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
+                           "ds-ahp-sac/lam-max-0.9"], [0, 1, 2, 3, 4]),
+    "matrix": (["nav2d"], ["ds-ahp-sac/matrix-mild", "ds-ahp-sac", "ds-ahp-sac/matrix-strong"],
+               [0, 1, 2]),
+    "hard": (["nav2d-hard"], ["ds-ahp-sac", "sac", "ppo-lag", "sac-lag"], [0, 1, 2]),
+    "point-goal": (["point-goal1"], MAIN_ALGORITHMS, [0, 1, 2]),
+    "bullet": (["bullet-nav"], MAIN_ALGORITHMS, [0, 1, 2, 3, 4]),
+}
+
+
+def test_every_spec_protocol_is_registered():
+    assert sorted(PROTOCOLS.ids()) == sorted(EXPECTED)
+
+
+@pytest.mark.parametrize("protocol_id", sorted(EXPECTED))
+def test_protocol_expands_to_its_grid(protocol_id):
+    protocol = PROTOCOLS.get(protocol_id)
+    tasks, labels, seeds = EXPECTED[protocol_id]
+    jobs = protocol.jobs()
+    assert len(jobs) == len(tasks) * len(labels) * len(seeds)
+    assert len(set(jobs)) == len(jobs)  # no job twice
+    expected = [
+        (task, label, seed) for task in tasks for label in labels for seed in seeds
+    ]
+    assert [(job.task, Entry(job.algorithm, job.variant).label, job.seed) for job in jobs] == expected
+    assert all(job.episodes is None and job.overrides == () for job in jobs)  # the task's budget
+    assert protocol.reference == Entry("ds-ahp-sac")
+    for job in jobs:
+        resolve(job)  # every id, variant and config resolves
+
+
+def test_lambda_sweeps_lambda_max_and_scores_episodes_201_to_500():
+    protocol = PROTOCOLS.get("lambda")
+    assert protocol.metric_range == (201, 500)
+    values = sorted(resolve(job).config.lam_max for job in protocol.jobs() if job.seed == 0)
+    assert values == [0.3, 0.5, 0.7, 0.9]
+
+
+def test_protocol_jobs_are_the_same_runs_as_task_and_algo_jobs():
+    """So a run made by `suite run --task nav2d --algo sac` counts for `main`."""
+    main_jobs = PROTOCOLS.get("main").jobs()
+    sac = next(job for job in main_jobs if job.algorithm == "sac" and job.seed == 3)
+    assert resolve(sac).key == resolve(Job("nav2d", "sac", 3)).key
+
+
+def test_a_reference_outside_the_entries_is_refused():
+    with pytest.raises(ValueError, match="reference"):
+        ProtocolSpec("x", ("nav2d",), (Entry("sac"),), (0,), reference=Entry("cpo"))
+
+
+def test_dry_run_lists_the_grid_and_what_is_done(tmp_path, capsys):
+    db = str(tmp_path / "r.db")
+    assert main(["run", "--protocol", "hard", "--dry-run", "--db", db]) == 0
+    printed = capsys.readouterr().out
+    assert "12 job(s), none done yet" in printed and "nav2d-hard sac-lag seed 2" in printed
+    # One of the protocol's jobs, shortened: a different run, so the grid is still all missing.
+    assert main(["run", "--task", "nav2d-hard", "--algo", "sac", "--seeds", "0", "--episodes",
+                 "1", "--db", db]) == 0
+    capsys.readouterr()
+    assert main(["run", "--protocol", "hard", "--dry-run", "--db", db]) == 0
+    assert "12 job(s): 12 missing" in capsys.readouterr().out
