@@ -4,8 +4,8 @@ It is the only writer of the results store. Each finished job is written at
 once, so an interruption loses at most the work of the jobs in flight since
 their last checkpoint; their rows stay ``running`` and the next `suite run`
 resumes them from their checkpoints (or restarts them cleanly without one).
-While jobs run, the driver writes a heartbeat per job (episodes done), so
-`suite status` tells a running job from an interrupted one.
+While jobs run, the driver writes heartbeats (each job's episodes done) and
+its host:pid, so `suite status` tells a running job from an interrupted one.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from suite.runner import Job, ResolvedJob, code_version, task_to_dict
 from suite.store import ResultsStore
 from suite.types import EpisodeRecord
 
-HEARTBEAT_SECONDS = 5.0  # at most one heartbeat write per job this often
+HEARTBEAT_SECONDS = 5.0  # at most one heartbeat write (every unfinished job at once) this often
 
 
 @dataclass
@@ -70,14 +70,15 @@ def run_jobs(
     # Heartbeats of every unfinished job of this grid (queued ones too, with no
     # episodes yet), so `suite status` tells a live grid from an interrupted one.
     episodes_done: dict[Job, int | None] = {job: None for job in pending}
-    last_beat = [0.0]
+    last_beat = 0.0
 
     def on_episode(job: Job, record: EpisodeRecord, rate: float) -> None:
+        nonlocal last_beat
         progress.episode(job, record, rate)
         episodes_done[job] = record.episode + 1
         now = time.monotonic()
-        if now - last_beat[0] >= HEARTBEAT_SECONDS:
-            last_beat[0] = now
+        if now - last_beat >= HEARTBEAT_SECONDS:
+            last_beat = now
             store.heartbeat({pending[job][1]: done for job, done in episodes_done.items()})
 
     for job, result in executor.run(list(pending), on_episode):

@@ -1,0 +1,48 @@
+"""`suite status`: each job's state from the store's rows, heartbeats and driver ids."""
+
+import time
+
+from suite.config import config_to_dict
+from suite.runner import Job, resolve, task_to_dict
+from suite.status import STALE_SECONDS, job_statuses, render_statuses
+from suite.store import ResultsStore
+
+
+def _start(store, item):
+    return store.start_run(item.key, episodes_budget=item.task.episodes,
+                           config=config_to_dict(item.config), task_spec=task_to_dict(item.task),
+                           code_version="test")
+
+
+def test_states_from_rows_heartbeats_and_the_driver(tmp_path):
+    jobs = [resolve(Job("nav2d", "random", seed, episodes=4)) for seed in range(5)]
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        running, queued, failed, done = (_start(store, item) for item in jobs[:4])
+        store.heartbeat({running: 3, queued: None})
+        store.fail_run(failed, "Traceback (most recent call last):\n  ...\nRuntimeError: boom")
+        store.finish_run(done, [], [], wall_seconds=1.0, env_steps=0)
+        now = time.time()
+        states = [status.state for status in job_statuses(jobs, store, now=now)]
+        assert states == ["running", "queued", "failed", "done", "missing"]
+        statuses = job_statuses(jobs, store, now=now)
+        assert statuses[0].episodes_done == 3
+        assert statuses[2].error == "RuntimeError: boom"
+        # No heartbeat for longer than STALE_SECONDS: its `suite run` is gone.
+        later = job_statuses(jobs, store, now=now + STALE_SECONDS + 1)
+        assert [status.state for status in later[:2]] == ["interrupted", "interrupted"]
+        text = render_statuses(statuses, "jobs")
+        assert text.splitlines()[0] == "jobs: 5 job(s): 1 done, 1 failed, 1 running, 1 queued, 1 missing"
+        assert "running     nav2d random seed 0 (3/4 episodes)" in text
+
+
+def test_a_run_whose_driver_process_is_gone_is_interrupted(tmp_path):
+    (item,) = [resolve(Job("nav2d", "random", 0, episodes=4))]
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        run_id = _start(store, item)
+        store.heartbeat({run_id: 1})
+        with store._connection:  # as if another, finished process on this host had started it
+            host = store.find(item.key).driver.rpartition(":")[0]
+            store._connection.execute("UPDATE runs SET driver=? WHERE run_id=?",
+                                      (f"{host}:{2**22 + 12345}", run_id))
+        (status,) = job_statuses([item], store)
+        assert status.state == "interrupted"
