@@ -81,7 +81,7 @@ class RunProgress:
         self._recent[job] = deque(maxlen=RECENT_EPISODES)
         if self._grid is None:
             self._grid = self._progress.add_task("grid", total=0, recent="", rate="")
-        self._start = time.monotonic()
+            self._start = time.monotonic()  # the ETA's clock starts with the grid
         self._refresh_grid()
 
     def finish(self, job: Job, *, failed: bool = False) -> None:

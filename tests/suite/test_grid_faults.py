@@ -21,10 +21,11 @@ from suite.registry import ALGORITHMS, register_algorithm
 from suite.runner import Job, execute, resolve
 from suite.status import job_statuses
 from suite.store import ResultsStore
+from tests.tiny import TINY
 
 SEEDS = "0-3"
 EPISODES = 4
-# Tiny SAC (tests/tiny.py) through the CLI: each job takes a few seconds.
+# Tiny SAC (tests/tiny.py, TINY["sac"]) through the CLI: each job takes a few seconds.
 GRID = ["run", "--task", "nav2d", "--algo", "sac", "--seeds", SEEDS, "--episodes", str(EPISODES),
         "--set", "warmup_steps=64", "--set", "batch_size=32", "--set", "actor_hidden=[16]",
         "--set", "critic_hidden=[16]", "--checkpoint-every", "1", "--workers", "2"]
@@ -102,9 +103,7 @@ def test_a_resumed_grid_job_matches_the_uninterrupted_job(tmp_path):
     """A job killed after its checkpoint resumes from it inside a grid run."""
     db = tmp_path / "grid.db"
     argv = [*GRID[:6], "0", *GRID[7:], "--db", str(db)]  # one seed
-    job = resolve(Job("nav2d", "sac", 0, episodes=EPISODES, overrides=(
-        ("warmup_steps", 64), ("batch_size", 32), ("actor_hidden", (16,)),
-        ("critic_hidden", (16,)))))
+    job = resolve(Job("nav2d", "sac", 0, episodes=EPISODES, overrides=TINY["sac"]))
     command = [*SUITE, *argv]
     process = _start(command)
     checkpoint_summary = None
