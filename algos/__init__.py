@@ -28,6 +28,7 @@ register_algorithm(
     "sac",
     "algos.sac:SAC",
     description="Soft Actor-Critic, twin Q, auto-tuned temperature; ignores cost (SPEC 4.1)",
+    seed_batched="algos.batched_sac:SeedBatchedSAC",
 )
 register_algorithm(
     "ds-ahp-sac",

@@ -17,8 +17,10 @@ step its unbatched run would take on the same batch and noise (to float32
 rounding). The order within a step is SAC's: critics, then the actor through
 the updated critics, then alpha, then the targets.
 
-This module is the learner only (networks, optimisers, one gradient step);
-acting, replay and the training loop of a batched run sit on top of it.
+:class:`BatchedSACLearner` is the learner (networks, optimisers, one
+gradient step); :class:`SeedBatchedSAC` puts acting, per-member replay and
+SAC's update schedule on top of it as a :class:`suite.types.SeedBatchedAlgorithm`,
+which :func:`suite.batched.train_seed_batched` trains.
 
 **Speed** (one gradient step at the SPEC defaults on nav2d's dims: obs 23,
 act 2, actor [128, 128], critics [64, 64], batch 256; one thread; medians of
@@ -40,24 +42,35 @@ optimiser and activations, which an unbatched SAC could adopt too.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 
-from algos.common.buffers import Batch
+from algos.common.buffers import Batch, ReplayBuffer
 from algos.common.ensemble import (
     BatchedQEnsemble,
     BatchedSquashedGaussianActor,
     build_members,
     polyak_update_,
 )
-from algos.common.networks import SquashedGaussianActor, TwinQ, frozen_parameters, target_copy
-from algos.common.seeding import derive_seed, torch_generator
+from algos.common.networks import (
+    ActionScale,
+    SquashedGaussianActor,
+    TwinQ,
+    frozen_parameters,
+    target_copy,
+)
+from algos.common.seeding import derive_seed, load_streams_state, streams_state, torch_generator
 from algos.sac import SACConfig, soft_critic_target
 from suite.errors import SuiteError
+from suite.types import EpisodeRecord, TaskSpec, Transition
 
 # ---------------------------------------------------------------------------
 # Loss maths, per member (pure functions; K = members, B = batch, H = heads)
@@ -326,3 +339,285 @@ class BatchedSACLearner:
             q_mean=q.detach().mean(dim=(1, 2)),
         )
         return diagnostics
+
+
+# ---------------------------------------------------------------------------
+# The seed-batched algorithm (suite.types.SeedBatchedAlgorithm)
+# ---------------------------------------------------------------------------
+
+# SAC's diagnostics, in the order ``SAC.update()`` reports them.
+SAC_DIAGNOSTICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "alpha_loss")
+
+
+class DeterministicActorPolicy:
+    """A finished member's final actor as an unbatched algorithm, for held-out evaluation.
+
+    Acts as ``SAC.act(obs, deterministic=True)`` does (tanh of the mean, scaled to
+    the env's box); it does not learn. Any squashed-Gaussian member (SAC, the
+    SAC-Lagrangians, DS-AHP-SAC) can use it.
+    """
+
+    def __init__(self, actor: SquashedGaussianActor, action_scale: ActionScale) -> None:
+        self.actor = actor
+        self.action_scale = action_scale
+
+    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
+        if not deterministic:
+            raise SuiteError("a batched member's final policy acts deterministically only")
+        obs_tensor = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, -1))
+        with torch.inference_mode():
+            unit = self.actor.deterministic(obs_tensor)[0].numpy()
+        return self.action_scale.to_env(unit)
+
+    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
+        raise SuiteError("a batched member's final policy does not learn")
+
+    def update(self) -> dict[str, float]:
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"actor": self.actor.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+
+
+@dataclass
+class _SACMember:
+    """What one unbatched SAC holds besides its networks: streams, replay, counters."""
+
+    rng: np.random.Generator
+    streams: MemberStreams
+    buffer: ReplayBuffer
+    env_steps: int = 0
+    episodes_done: int = 0
+    pending_updates: int = 0
+    finished: bool = False
+    final_actor: SquashedGaussianActor | None = None
+    last_batch: Batch | None = None
+
+
+def lockstep_steps(pending: dict[int, int]) -> int:
+    """The number of updates due, which lockstep makes the same for every active member."""
+    counts = set(pending.values())
+    if len(counts) > 1:
+        raise SuiteError(f"seed-batched members fell out of lockstep: updates due {pending}")
+    return counts.pop() if counts else 0
+
+
+class SeedBatchedSAC:
+    """K seeds of SAC (SPEC 4.1) in lockstep: :class:`BatchedSACLearner` plus, per
+    member, what ``algos.sac.SAC`` does around its gradient step.
+
+    Member k draws from ``rngs[k]`` what ``SAC.__init__`` draws from its rng
+    (:func:`sac_member_streams`), takes its warm-up actions from it, its action
+    noise from its own generator, and samples its own :class:`ReplayBuffer`
+    with its own stream; the update schedule is SAC's, counted per member.
+    """
+
+    Config = SACConfig
+
+    def __init__(
+        self,
+        *,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        task: TaskSpec,
+        config: SACConfig,
+        rngs: Sequence[np.random.Generator],
+    ) -> None:
+        if not isinstance(observation_space, gym.spaces.Box):
+            raise SuiteError(f"SAC needs a Box observation space, got {observation_space!r}")
+        self.config = config
+        self.task = task
+        self.action_scale = ActionScale.from_space(action_space)
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.act_dim = self.action_scale.act_dim
+        rngs = list(rngs)
+        self.learner, streams = BatchedSACLearner.from_rngs(
+            obs_dim=self.obs_dim, act_dim=self.act_dim, config=config, rngs=rngs
+        )
+        self.members = len(rngs)
+        self._members = [
+            _SACMember(rng, member_streams, self._new_buffer())
+            for rng, member_streams in zip(rngs, streams)
+        ]
+
+    def _new_buffer(self) -> ReplayBuffer:
+        return ReplayBuffer(self.obs_dim, self.act_dim, self.config.buffer_capacity)
+
+    # -- the SeedBatchedAlgorithm protocol ---------------------------------------
+
+    def act(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
+        """Uniform during a member's warm-up (from its rng), else pi(.|s) with its noise."""
+        units = np.zeros((self.members, self.act_dim))
+        learning = [k for k in active if self._members[k].env_steps >= self.config.warmup_steps]
+        for k in active:
+            if self._members[k].env_steps < self.config.warmup_steps:
+                units[k] = self._members[k].rng.uniform(-1.0, 1.0, size=self.act_dim)
+        if learning:
+            # The draw SAC.act makes: randn((1, act_dim)) from the member's action generator.
+            noise = torch.zeros(self.members, 1, self.act_dim)  # the others' rows: unused
+            for k in learning:
+                noise[k] = torch.randn(
+                    (1, self.act_dim), generator=self._members[k].streams.act_generator
+                )
+            obs_tensor = torch.as_tensor(
+                np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
+            )
+            with torch.inference_mode():
+                action, _ = self.learner.actor.sample_with_noise(obs_tensor, noise)
+            sampled = action[:, 0].numpy()
+            for k in learning:
+                units[k] = sampled[k]
+        return np.stack([self.action_scale.to_env(unit) for unit in units])
+
+    def observe(
+        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
+    ) -> None:
+        """As ``SAC.observe``: store (action in the unit box), count, schedule updates."""
+        state = self._members[member]
+        if not self.action_scale.is_unit:
+            transition = dataclasses.replace(
+                transition, action=self.action_scale.to_unit(transition.action)
+            )
+        state.buffer.add(transition)
+        state.env_steps += 1
+        state.episodes_done += len(finished_episodes)
+        config = self.config
+        if state.env_steps >= config.warmup_steps and state.env_steps % config.update_every == 0:
+            state.pending_updates += config.gradient_steps
+
+    def update(self, active: list[int]) -> list[dict[str, float]]:
+        """As ``SAC.update`` for every active member, their gradient steps taken together."""
+        reports: list[dict[str, float]] = [{} for _ in range(self.members)]
+        pending = {k: self._members[k].pending_updates for k in active}
+        for k in active:
+            self._members[k].pending_updates = 0
+        steps = lockstep_steps(pending)
+        if steps == 0 or len(self._members[active[0]].buffer) < self.config.batch_size:
+            return reports
+        totals: dict[int, dict[str, float]] = {k: {} for k in active}
+        for _ in range(steps):
+            diagnostics = self.learner.gradient_step(self._member_batch())
+            values = {key: diagnostics[key].tolist() for key in SAC_DIAGNOSTICS if key in diagnostics}
+            for k in active:
+                for key, per_member in values.items():
+                    totals[k][key] = totals[k].get(key, 0.0) + per_member[k]
+        for k in active:
+            reports[k] = {key: value / steps for key, value in totals[k].items()}
+        return reports
+
+    def finish(self, member: int) -> None:
+        state = self._members[member]
+        state.finished = True
+        state.final_actor = self.learner.actor.member_actor(member)
+
+    def policy(self, member: int) -> DeterministicActorPolicy:
+        final_actor = self._members[member].final_actor
+        if final_actor is None:
+            raise SuiteError(f"member {member} has not finished; it has no final policy yet")
+        return DeterministicActorPolicy(final_actor, self.action_scale)
+
+    def _member_batch(self) -> MemberBatch:
+        """One mini-batch per member: an unfinished member samples its own buffer with its own
+        stream (as SAC does); a finished member's slot gets its last batch again, or, if it
+        never learned, one drawn from its buffer without touching its streams (discarded)."""
+        batches = []
+        for state in self._members:
+            if not state.finished:
+                state.last_batch = state.buffer.sample(
+                    self.config.batch_size, state.streams.sample_rng
+                )
+            elif state.last_batch is None:
+                state.last_batch = state.buffer.sample(
+                    self.config.batch_size, np.random.default_rng(0)
+                )
+            batches.append(state.last_batch)
+        return MemberBatch.stack(batches)
+
+    # -- checkpoints -------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue every member identically, as a deep copy.
+
+        A finished member's slot goes on computing on a repeated batch after it
+        finishes; that batch is not saved (its results are discarded either way).
+        """
+        learner = self.learner
+        members = []
+        for state in self._members:
+            members.append(
+                {
+                    "buffer": state.buffer.state_dict(),
+                    "counters": {
+                        "env_steps": state.env_steps,
+                        "episodes_done": state.episodes_done,
+                        "pending_updates": state.pending_updates,
+                        "finished": state.finished,
+                    },
+                    "final_actor": (
+                        None if state.final_actor is None else state.final_actor.state_dict()
+                    ),
+                    **streams_state(
+                        rng=state.rng,
+                        sample_rng=state.streams.sample_rng,
+                        act_generator=state.streams.act_generator,
+                        update_generator=state.streams.update_generator,
+                    ),
+                }
+            )
+        return copy.deepcopy(
+            {
+                "actor": learner.actor.state_dict(),
+                "critic": learner.critic.state_dict(),
+                "critic_target": learner.critic_target.state_dict(),
+                "actor_optimizer": learner.actor_optimizer.state_dict(),
+                "critic_optimizer": learner.critic_optimizer.state_dict(),
+                "log_alpha": learner.log_alpha.detach(),
+                "alpha_optimizer": (
+                    None
+                    if learner.alpha_optimizer is None
+                    else learner.alpha_optimizer.state_dict()
+                ),
+                "gradient_updates": learner.gradient_updates,
+                "members": members,
+            }
+        )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
+        if len(state["members"]) != self.members:
+            raise SuiteError(
+                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
+            )
+        learner = self.learner
+        learner.actor.load_state_dict(state["actor"])
+        learner.critic.load_state_dict(state["critic"])
+        learner.critic_target.load_state_dict(state["critic_target"])
+        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        with torch.no_grad():
+            learner.log_alpha.copy_(state["log_alpha"])
+        if learner.alpha_optimizer is not None:
+            learner.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        learner.gradient_updates = int(state["gradient_updates"])
+        for member, saved in zip(self._members, state["members"]):
+            member.buffer.load_state_dict(saved["buffer"])
+            counters = saved["counters"]
+            member.env_steps = int(counters["env_steps"])
+            member.episodes_done = int(counters["episodes_done"])
+            member.pending_updates = int(counters["pending_updates"])
+            member.finished = bool(counters["finished"])
+            member.last_batch = None
+            member.final_actor = None
+            if saved["final_actor"] is not None:
+                member.final_actor = self.learner.actor.member_actor(0)
+                member.final_actor.load_state_dict(saved["final_actor"])
+            load_streams_state(
+                saved,
+                rng=member.rng,
+                sample_rng=member.streams.sample_rng,
+                act_generator=member.streams.act_generator,
+                update_generator=member.streams.update_generator,
+            )

@@ -50,6 +50,7 @@ class CheckpointDir:
         self, key: RunKey, code_version: str, algorithm_state: dict[str, Any], state: TrainState
     ) -> Path:
         self.directory.mkdir(parents=True, exist_ok=True)
+        self._drop_batch_of(key)  # the run goes on alone: its batch's file is stale
         payload = {
             "format": FORMAT,
             "key": dataclasses.asdict(key),
@@ -105,8 +106,78 @@ class CheckpointDir:
         return Resume(payload["algorithm"], TrainState(result, payload["env_rng"]))
 
     def discard(self, key: RunKey) -> None:
+        """Remove the run's checkpoint, and the seed batch's it belongs to, if any."""
+        self._drop_batch_of(key)
         self.path(key).unlink(missing_ok=True)
         self.path(key).with_suffix(".json").unlink(missing_ok=True)
+
+    def batch_of(self, key: RunKey) -> str | None:
+        """The file name of the seed batch whose checkpoint holds this run, if any."""
+        try:
+            batch = json.loads(self.path(key).with_suffix(".json").read_text()).get("batch")
+        except (OSError, ValueError, AttributeError):
+            return None
+        return batch if batch and (self.directory / batch).exists() else None
+
+    def _drop_batch_of(self, key: RunKey) -> None:
+        batch = self.batch_of(key)
+        if batch:
+            (self.directory / batch).unlink(missing_ok=True)
+
+    # -- seed batches (suite.batched): one file for the batch, a sidecar per member
+
+    def batch_path(self, keys: list[RunKey]) -> Path:
+        digest = hashlib.sha256(
+            repr([dataclasses.astuple(key) for key in keys]).encode()
+        ).hexdigest()[:16]
+        first = keys[0]
+        variant = "" if first.variant == "default" else f"_{first.variant}"
+        seeds = "-".join(str(key.seed) for key in keys)
+        return self.directory / f"{first.task}_{first.algorithm}{variant}_batch_s{seeds}_{digest}.pt"
+
+    def save_batch(
+        self, keys: list[RunKey], code_version: str, state: dict[str, Any], episodes: list[int]
+    ) -> Path:
+        """Save a seed batch's state; each member's sidecar names the batch file and
+        the member's episodes, so `suite status` reads it as that run's checkpoint."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "format": FORMAT,
+            "keys": [dataclasses.asdict(key) for key in keys],
+            "code_version": code_version,
+            "state": state,
+        }
+        path = self.batch_path(keys)
+        temporary = path.with_suffix(f".tmp{os.getpid()}")
+        torch.save(payload, temporary)
+        os.replace(temporary, path)
+        for key, done in zip(keys, episodes):
+            summary = self.path(key).with_suffix(".json")
+            temporary = summary.with_suffix(f".tmp{os.getpid()}")
+            temporary.write_text(json.dumps({"episodes": done, "batch": path.name}))
+            os.replace(temporary, summary)
+        return path
+
+    def load_batch(self, keys: list[RunKey], code_version: str) -> dict[str, Any] | None:
+        """The seed batch's saved state, or None when there is none usable (then removed)."""
+        path = self.batch_path(keys)
+        if not path.exists():
+            return None
+        try:
+            payload = torch.load(path, weights_only=True)
+        except Exception:  # noqa: BLE001  (a truncated or foreign file: start over)
+            payload = None
+        if (
+            payload is None
+            or payload.get("format") != FORMAT
+            or payload.get("keys") != [dataclasses.asdict(key) for key in keys]
+            or payload.get("code_version") != code_version
+        ):
+            for key in keys:
+                self.discard(key)
+            path.unlink(missing_ok=True)
+            return None
+        return payload["state"]
 
 
 def default_checkpoint_dir(db_path: str | Path) -> Path:

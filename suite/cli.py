@@ -24,6 +24,8 @@ from suite.errors import SuiteError
 
 DEFAULT_DB = "results/suite.db"
 DEFAULT_OUT = "results/leaderboard"
+# Seeds trained together by default (suite.planning); SPEC 5's protocols have at most 5.
+DEFAULT_SEED_BATCH = 8
 DEFAULT_CHECKPOINT_EVERY = 50  # episodes: a 500-episode run loses at most a tenth when killed
 
 
@@ -90,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                      f"(default {DEFAULT_CHECKPOINT_EVERY})")
     run.add_argument("--checkpoint-dir", help="where runs checkpoint (default: DB.checkpoints; "
                      "on a multi-node Ray cluster, a directory every node shares)")
+    run.add_argument("--seed-batch", type=int, default=DEFAULT_SEED_BATCH, metavar="K",
+                     help="train up to K seeds of one job together as a batched ensemble, "
+                     "where the algorithm can (see `suite list`); 1: every job alone "
+                     f"(default {DEFAULT_SEED_BATCH})")
 
     status = commands.add_parser("status", help="done, running, failed and missing jobs")
     _add_selection(status, required=False)
@@ -169,7 +175,8 @@ def command_list() -> None:
     print("\nAlgorithms (variants):")
     for entry in ALGORITHMS:
         print(f"  {entry.id:<14} {entry.description}")
-        print(f"  {'':<14} variants: {', '.join(entry.variant_names())}")
+        batched = "; seeds batch (--seed-batch)" if entry.seed_batched_entry_point else ""
+        print(f"  {'':<14} variants: {', '.join(entry.variant_names())}{batched}")
     print("\nProtocols (suite run --protocol P):")
     for protocol in PROTOCOLS:
         print(f"  {protocol.id:<14} {len(protocol.jobs()):>3} jobs  {protocol.description}")
@@ -187,6 +194,8 @@ def command_run(args: argparse.Namespace) -> int:
     resolved = [resolve(job) for job in jobs]  # every bad id or key fails here, before any work
     if args.checkpoint_every < 0:
         raise SuiteError(f"--checkpoint-every must be 0 (off) or more, got {args.checkpoint_every}")
+    if args.seed_batch < 1:
+        raise SuiteError(f"--seed-batch must be at least 1 (1: no batching), got {args.seed_batch}")
     checkpoint_dir = str(args.checkpoint_dir or default_checkpoint_dir(args.db))
     if args.dry_run:
         if not Path(args.db).exists():
@@ -212,7 +221,13 @@ def command_run(args: argparse.Namespace) -> int:
         progress = stack.enter_context(RunProgress())
         try:
             summary = run_jobs(
-                resolved, store, executor, progress, checkpoint_dir=checkpoint_dir, version=version
+                resolved,
+                store,
+                executor,
+                progress,
+                checkpoint_dir=checkpoint_dir,
+                version=version,
+                seed_batch=args.seed_batch,
             )
         except KeyboardInterrupt:
             progress.message(

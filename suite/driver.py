@@ -17,6 +17,7 @@ from suite.checkpoints import CheckpointDir
 from suite.config import config_to_dict
 from suite.executors import Executor, JobFailed
 from suite.metrics import run_metrics
+from suite.planning import describe, plan_units
 from suite.progress import RunProgress
 from suite.runner import Job, ResolvedJob, code_version, task_to_dict
 from suite.store import ResultsStore
@@ -40,13 +41,17 @@ def run_jobs(
     *,
     checkpoint_dir: str | None = None,
     version: str | None = None,
+    seed_batch: int = 1,
 ) -> RunSummary:
     """Run what is not yet done. Resolve jobs first (:func:`suite.runner.resolve`), so
     every bad id or key fails before the store is touched. ``checkpoint_dir`` is
-    where the executor's jobs checkpoint; a run's file goes once it is stored."""
+    where the executor's jobs checkpoint; a run's file goes once it is stored.
+    ``seed_batch`` > 1 trains up to that many seeds of one job together
+    (:mod:`suite.planning`); 1 runs every job alone."""
     summary = RunSummary()
     pending: dict[Job, tuple[ResolvedJob, int]] = {}
     version = code_version() if version is None else version
+    costs = store.seconds_per_episode()
     checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
     for item in resolved:
         existing = store.find(item.key)
@@ -81,7 +86,19 @@ def run_jobs(
             last_beat = now
             store.heartbeat({pending[job][1]: done for job, done in episodes_done.items()})
 
-    for job, result in executor.run(list(pending), on_episode):
+    units, notes = plan_units(
+        [item for item, _ in pending.values()],
+        max_members=seed_batch,
+        workers=getattr(executor, "workers", 1),
+        checkpoints=_checkpointing(executor),
+        known_cost=lambda task, algorithm: costs.get((task, algorithm)),
+        saved_batch=(lambda item: checkpoints.batch_of(item.key)) if checkpoints else None,
+    ) if pending else ([], [])
+    for note in notes:
+        progress.message(note)
+    if seed_batch > 1 and units:
+        progress.message(describe(units))
+    for job, result in executor.run(units, on_episode):
         item, run_id = pending[job]
         episodes_done.pop(job, None)
         if isinstance(result, BaseException):
@@ -99,6 +116,7 @@ def run_jobs(
             wall_seconds=result.wall_seconds,
             env_steps=result.env_steps,
             evals=result.evals,
+            execution=result.execution,
         )
         if checkpoints is not None:
             checkpoints.discard(item.key)  # only after the run is committed
@@ -115,3 +133,9 @@ def run_jobs(
         )
         progress.finish(job)
     return summary
+
+
+def _checkpointing(executor: Executor) -> bool:
+    """Whether the executor's runs save checkpoints (then a batch must be able to)."""
+    options = getattr(executor, "options", None)
+    return bool(options and options.checkpoint_dir and options.checkpoint_every > 0)

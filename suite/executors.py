@@ -1,9 +1,12 @@
 """Executors run pure jobs and hand back their results; only the driver writes the store.
 
-An executor's :meth:`run` takes jobs and an episode-progress callback and
-yields ``(job, JobResult | BaseException)`` as jobs finish, in completion
-order. The local executor is a process pool on this machine (or the calling
-process itself for one worker).
+An executor's :meth:`run` takes work units and an episode-progress callback
+and yields ``(job, JobResult | BaseException)`` as jobs finish, in completion
+order. A unit is a :class:`Job` or a :class:`SeedBatch` (several seeds of one
+job trained together by :func:`suite.batched.train_seed_batched`, one process,
+one core), whose jobs are yielded together when it finishes. The local
+executor is a process pool on this machine (or the calling process itself
+for one worker).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import queue
 import traceback
 from collections.abc import Callable, Iterator
 from concurrent import futures
+from dataclasses import dataclass
 from typing import Protocol
 
 from suite.errors import SuiteError
@@ -38,9 +42,31 @@ class JobFailed(Exception):
         return self.args[0]
 
 
+@dataclass(frozen=True)
+class SeedBatch:
+    """Jobs that differ only in their seed, trained as one batched ensemble."""
+
+    jobs: tuple[Job, ...]
+
+    @property
+    def label(self) -> str:
+        from suite.batched import batch_label
+
+        return batch_label(self.jobs)
+
+
+Unit = Job | SeedBatch
+
+
+def unit_jobs(unit: Unit) -> tuple[Job, ...]:
+    return unit.jobs if isinstance(unit, SeedBatch) else (unit,)
+
+
 class Executor(Protocol):
+    workers: int
+
     def run(
-        self, jobs: list[Job], on_episode: EpisodeProgress
+        self, units: list[Unit], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]: ...
 
 
@@ -59,47 +85,48 @@ class LocalExecutor:
         self.options = options or RunOptions()
 
     def run(
-        self, jobs: list[Job], on_episode: EpisodeProgress
+        self, units: list[Unit], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]:
-        if not jobs:  # everything was done already
+        if not units:  # everything was done already
             return
-        if self.workers == 1 or len(jobs) == 1:
-            yield from self._run_inline(jobs, on_episode)
+        if self.workers == 1 or len(units) == 1:
+            yield from self._run_inline(units, on_episode)
         else:
-            yield from self._run_pool(jobs, on_episode)
+            yield from self._run_pool(units, on_episode)
 
     def _run_inline(
-        self, jobs: list[Job], on_episode: EpisodeProgress
+        self, units: list[Unit], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]:
-        for job in jobs:
+        for unit in units:
             try:
-                result: JobResult | BaseException = run_job(
-                    job, self.options, lambda record, rate, job=job: on_episode(job, record, rate)
-                )
+                results: list[JobResult] | BaseException = run_unit(unit, self.options, on_episode)
             except (SuiteError, JobFailed) as error:
-                result = error
-            yield job, result
+                results = error
+            yield from unit_outcomes(unit, results)
 
     def _run_pool(
-        self, jobs: list[Job], on_episode: EpisodeProgress
+        self, units: list[Unit], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]:
         context = multiprocessing.get_context("spawn")  # no forked torch or sqlite state
         with context.Manager() as manager:
             events = manager.Queue()
             pool = futures.ProcessPoolExecutor(
-                max_workers=min(self.workers, len(jobs)), mp_context=context
+                max_workers=min(self.workers, len(units)), mp_context=context
             )
             try:
-                pending = {pool.submit(_pool_worker, job, self.options, events): job for job in jobs}
+                pending = {
+                    pool.submit(_pool_worker, unit, self.options, events): unit for unit in units
+                }
                 while pending:
                     done, _ = futures.wait(pending, timeout=0.2, return_when=futures.FIRST_COMPLETED)
                     _drain(events, on_episode)
                     for future in done:
-                        job = pending.pop(future)
+                        unit = pending.pop(future)
                         try:
-                            yield job, future.result()
+                            results: list[JobResult] | BaseException = future.result()
                         except BaseException as error:  # noqa: BLE001  (reported per job)
-                            yield job, error
+                            results = error
+                        yield from unit_outcomes(unit, results)
                 _drain(events, on_episode)
             except BaseException:
                 # Interrupted: stop the workers now rather than finishing their jobs.
@@ -124,8 +151,46 @@ def run_job(
         raise JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc()) from None
 
 
-def _pool_worker(job: Job, options: RunOptions, events: queue.Queue) -> JobResult:
-    return run_job(job, options, lambda record, rate: events.put((job, record, rate)))
+def run_batch(
+    batch: SeedBatch, options: RunOptions, emit: EpisodeProgress
+) -> list[JobResult]:
+    """A seed batch's job function: :func:`suite.batched.train_seed_batched`, errors
+    handled as :func:`run_job` handles them."""
+    from suite.batched import train_seed_batched
+
+    try:
+        return train_seed_batched(
+            batch.jobs,
+            lambda job, record, _diagnostics, rate: emit(job, record, rate),
+            options,
+        )
+    except SuiteError:
+        raise
+    except Exception as error:  # noqa: BLE001  (carried to the driver with its traceback)
+        raise JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc()) from None
+
+
+def run_unit(unit: Unit, options: RunOptions, emit: EpisodeProgress) -> list[JobResult]:
+    """What every executor runs for a unit: its jobs' results, in the unit's order."""
+    if isinstance(unit, SeedBatch):
+        return run_batch(unit, options, emit)
+    return [run_job(unit, options, lambda record, rate: emit(unit, record, rate))]
+
+
+def unit_outcomes(
+    unit: Unit, results: list[JobResult] | BaseException
+) -> Iterator[tuple[Job, JobResult | BaseException]]:
+    """(job, its result) for each job of a finished unit; a failed unit fails every job."""
+    jobs = unit_jobs(unit)
+    if isinstance(results, BaseException):
+        for job in jobs:
+            yield job, results
+    else:
+        yield from zip(jobs, results)
+
+
+def _pool_worker(unit: Unit, options: RunOptions, events: queue.Queue) -> list[JobResult]:
+    return run_unit(unit, options, lambda job, record, rate: events.put((job, record, rate)))
 
 
 def _drain(events: queue.Queue, on_episode: EpisodeProgress) -> None:

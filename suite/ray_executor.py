@@ -1,8 +1,9 @@
 """The Ray executor: the suite's pure jobs on a Ray cluster, for grids beyond one machine.
 
 :class:`RayExecutor` implements the same protocol as
-:class:`suite.executors.LocalExecutor` and runs the same job function,
-:func:`suite.executors.run_job`, as one Ray task per job with one CPU each.
+:class:`suite.executors.LocalExecutor` and runs the same job functions,
+:func:`suite.executors.run_unit`, as one Ray task per unit (a job or a seed
+batch) with one CPU each.
 Results come back in completion order; workers never touch the results store.
 Workers push each finished episode to a small progress actor, which the driver
 drains while it waits, so progress shows while the jobs run. Each job trains on
@@ -39,7 +40,14 @@ from collections.abc import Iterator
 from typing import Any, Self
 
 from suite.errors import SuiteError
-from suite.executors import EpisodeProgress, JobFailed, default_workers, run_job
+from suite.executors import (
+    EpisodeProgress,
+    JobFailed,
+    Unit,
+    default_workers,
+    run_unit,
+    unit_outcomes,
+)
 from suite.runner import Job, JobResult, RunOptions
 from suite.types import EpisodeRecord
 
@@ -125,16 +133,23 @@ class RayExecutor:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
+    @property
+    def workers(self) -> int:
+        """The CPUs of the Ray instance or cluster (each unit takes one)."""
+        import ray
+
+        return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
     def run(
-        self, jobs: list[Job], on_episode: EpisodeProgress
+        self, units: list[Unit], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]:
-        """Submit every job at once (Ray queues what the CPUs cannot take yet) and
-        yield ``(job, result or exception)`` as each finishes, relaying episode
+        """Submit every unit (a job or a seed batch) at once (Ray queues what the CPUs
+        cannot take yet) and yield ``(job, result or exception)`` as each finishes, relaying episode
         progress to ``on_episode`` meanwhile. A failed job never stops the others; an
         exception in this loop (Ctrl-C included) cancels every unfinished job."""
         import ray
 
-        if not jobs:
+        if not units:
             return
         inbox = self._inbox(ray)
         self._runs += 1
@@ -143,7 +158,7 @@ class RayExecutor:
         # a segfault) than a lost node, and the driver records it as failed; the next
         # `suite run` restarts failed runs.
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_worker)
-        pending = {task.remote(job, self.options, inbox, run_id): job for job in jobs}
+        pending = {task.remote(unit, self.options, inbox, run_id): unit for unit in units}
         try:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=_POLL_SECONDS)
@@ -151,8 +166,8 @@ class RayExecutor:
                 for job, record, rate in ray.get(inbox.take.remote(run_id)):
                     on_episode(job, record, rate)
                 for ref in done:
-                    job = pending.pop(ref)
-                    yield job, _outcome(ray, ref, job)
+                    unit = pending.pop(ref)
+                    yield from unit_outcomes(unit, _outcome(ray, ref, unit))
         except BaseException:
             # Interrupted, or the consumer stopped: free the CPUs now rather than
             # finishing jobs whose results nobody will store.
@@ -187,17 +202,17 @@ class _ProgressInbox:
         return events
 
 
-def _ray_worker(job: Job, options: RunOptions, inbox: Any, run_id: int) -> JobResult:
-    """The body of a Ray task: the job function, with its episodes pushed to the inbox."""
+def _ray_worker(unit: Unit, options: RunOptions, inbox: Any, run_id: int) -> list[JobResult]:
+    """The body of a Ray task: the unit's job function, with its episodes pushed to the inbox."""
     import ray
 
     pushed: list[Any] = []  # the last push only: an actor runs one caller's calls in order
 
-    def emit(record: EpisodeRecord, rate: float) -> None:
+    def emit(job: Job, record: EpisodeRecord, rate: float) -> None:
         pushed[:] = [inbox.push.remote(run_id, job, record, rate)]
 
     try:
-        return run_job(job, options, emit)
+        return run_unit(unit, options, emit)
     finally:
         # Return only once every episode is in the inbox, so that the driver relays
         # them all before it yields this job's result.
@@ -205,7 +220,7 @@ def _ray_worker(job: Job, options: RunOptions, inbox: Any, run_id: int) -> JobRe
             ray.get(pushed[0])
 
 
-def _outcome(ray: Any, ref: Any, job: Job) -> JobResult | BaseException:
+def _outcome(ray: Any, ref: Any, unit: Unit) -> list[JobResult] | BaseException:
     """A finished task's result, or the exception the job function raised (unwrapped
     from Ray's RayTaskError, so the driver sees the JobFailed or SuiteError itself)."""
     try:
@@ -222,6 +237,6 @@ def _outcome(ray: Any, ref: Any, job: Job) -> JobResult | BaseException:
         # NodeDiedError, ...) or the task could not run at all.
         summary = str(error).strip().splitlines()[0] if str(error).strip() else ""
         return JobFailed(
-            f"the Ray worker running {job.label} was lost ({type(error).__name__}): {summary}",
+            f"the Ray worker running {unit.label} was lost ({type(error).__name__}): {summary}",
             str(error),
         )

@@ -39,9 +39,17 @@ class AlgorithmEntry:
     entry_point: str
     description: str
     variants: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    # The class that trains several seeds of it as one batched ensemble
+    # (suite.types.SeedBatchedAlgorithm), or None where there is none.
+    seed_batched_entry_point: str | None = None
 
     def load(self) -> type:
         return load_entry_point(self.entry_point)
+
+    def load_seed_batched(self) -> type | None:
+        if self.seed_batched_entry_point is None:
+            return None
+        return load_entry_point(self.seed_batched_entry_point)
 
     def variant_overrides(self, variant: str) -> Mapping[str, Any]:
         if variant == DEFAULT_VARIANT:
@@ -114,10 +122,11 @@ def register_algorithm(
     *,
     description: str,
     variants: Mapping[str, Mapping[str, Any]] | None = None,
+    seed_batched: str | None = None,
 ) -> None:
     variants = dict(variants or {})
     if DEFAULT_VARIANT in variants:
         raise SuiteError(f"variant name {DEFAULT_VARIANT!r} is reserved (it means no overrides)")
     ALGORITHMS.register(
-        algorithm_id, AlgorithmEntry(algorithm_id, entry_point, description, variants)
+        algorithm_id, AlgorithmEntry(algorithm_id, entry_point, description, variants, seed_batched)
     )

@@ -57,6 +57,8 @@ class JobResult:
     wall_seconds: float = 0.0
     env_steps: int = 0
     evals: list[EpisodeRecord] = field(default_factory=list)  # held-out, deterministic policy
+    # How it ran: "single" (suite.runner.execute) or "seed-batch of K" (suite.batched).
+    execution: str = "single"
 
 
 def resolve(job: Job) -> ResolvedJob:

@@ -50,6 +50,7 @@ CREATE TABLE IF NOT EXISTS runs (
     heartbeat_at REAL,
     episodes_done INTEGER,
     driver TEXT,
+    execution TEXT,
     UNIQUE (task, algorithm, variant, config_hash, seed)
 );
 CREATE TABLE IF NOT EXISTS episodes (
@@ -125,6 +126,8 @@ class RunRow:
     episodes_done: int | None = None
     error: str | None = None
     driver: str | None = None  # "host:pid" of the `suite run` that started it
+    # "single" or "seed-batch of K" (suite.batched); None: stored before it was recorded
+    execution: str | None = None
 
 
 class ResultsStore:
@@ -217,11 +220,13 @@ class ResultsStore:
         wall_seconds: float,
         env_steps: int,
         evals: Iterable[EpisodeRecord] = (),
+        execution: str = "single",
     ) -> None:
         """Write a run's records and mark it done, all in one transaction.
 
         ``evals`` are the held-out episodes of the final policy (``episode`` in
-        the evals table is the training episodes completed when it was evaluated).
+        the evals table is the training episodes completed when it was evaluated);
+        ``execution`` says how it ran (alone, or as a member of a seed batch).
         """
         evals = list(evals)
         with self._connection:
@@ -252,9 +257,9 @@ class ResultsStore:
                 ],
             )
             self._connection.execute(
-                "UPDATE runs SET status='done', finished_at=?, wall_seconds=?, env_steps=?"
-                " WHERE run_id=?",
-                (time.time(), wall_seconds, env_steps, run_id),
+                "UPDATE runs SET status='done', finished_at=?, wall_seconds=?, env_steps=?,"
+                " execution=? WHERE run_id=?",
+                (time.time(), wall_seconds, env_steps, execution, run_id),
             )
 
     def heartbeat(self, episodes_done: dict[int, int | None]) -> None:
@@ -284,6 +289,15 @@ class ResultsStore:
             params = (status,)
         query += " ORDER BY task, algorithm, variant, config_hash, seed"
         return [self._run_row(row) for row in self._connection.execute(query, params)]
+
+    def seconds_per_episode(self) -> dict[tuple[str, str], float]:
+        """(task, algorithm) -> wall seconds per training episode over its finished runs
+        (for ordering a grid's work; a seed batch's members each report the batch's time)."""
+        rows = self._connection.execute(
+            "SELECT task, algorithm, SUM(wall_seconds) / SUM(episodes_budget) FROM runs"
+            " WHERE status='done' AND wall_seconds IS NOT NULL GROUP BY task, algorithm"
+        )
+        return {(task, algorithm): float(value) for task, algorithm, value in rows if value}
 
     def episodes(self, run_id: int) -> list[EpisodeRecord]:
         rows = self._connection.execute(
@@ -349,6 +363,7 @@ class ResultsStore:
             episodes_done=values["episodes_done"],
             error=values["error"],
             driver=values["driver"],
+            execution=values["execution"],
         )
 
 
@@ -357,7 +372,12 @@ def driver_id() -> str:
 
 
 # Columns added after the first release: a store made by an older suite gains them on open.
-ADDED_COLUMNS = {"heartbeat_at": "REAL", "episodes_done": "INTEGER", "driver": "TEXT"}
+ADDED_COLUMNS = {
+    "heartbeat_at": "REAL",
+    "episodes_done": "INTEGER",
+    "driver": "TEXT",
+    "execution": "TEXT",
+}
 
 
 def _add_missing_columns(connection: sqlite3.Connection) -> None:

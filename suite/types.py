@@ -97,3 +97,55 @@ class Algorithm(Protocol):
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
+
+
+@runtime_checkable
+class SeedBatchedAlgorithm(Protocol):
+    """K runs of one algorithm that differ only in their seed, trained in lockstep
+    by :func:`suite.batched.train_seed_batched` as one batched ensemble. Built as
+
+        cls(observation_space=..., action_space=..., task=..., config=..., rngs=[...])
+
+    with ``rngs[k]`` member k's algorithm stream (``run_seeds(seed_k).algorithm``).
+    Member k draws from it what the unbatched class draws from ``rng``, in the
+    same order, so its initial networks, warm-up actions and random streams are
+    those of the unbatched run with seed k. Member index k is the position in
+    ``rngs``; ``members`` is K.
+
+    All members start together and step together, so every active member has
+    taken the same number of env steps and is due the same updates; a member
+    whose budget is spent is *finished*: it is no longer stepped, observed or
+    reported, and its slot may go on computing (its results are discarded).
+    """
+
+    members: int
+
+    def act(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
+        """(K, obs_dim) observations -> (K, act_dim) env actions; only the rows of
+        ``active`` members count (the others are zeros in, anything out). Member k
+        draws what the unbatched ``act(obs[k])`` draws, from its own streams."""
+        ...
+
+    def observe(
+        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
+    ) -> None:
+        """As the unbatched ``observe``, for one member."""
+        ...
+
+    def update(self, active: list[int]) -> list[dict[str, float]]:
+        """Take the updates due; one dict per member (K), each what the unbatched
+        ``update()`` would return ({} for inactive members or when none was due)."""
+        ...
+
+    def finish(self, member: int) -> None:
+        """Member ``member``'s training is over: its current policy is its final one."""
+        ...
+
+    def policy(self, member: int) -> Algorithm:
+        """A finished member's final policy as an unbatched algorithm that acts as the
+        unbatched ``act(obs, deterministic=True)`` does (for held-out evaluation)."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...

@@ -18,6 +18,7 @@ import torch
 
 import suite.batched
 import suite.runner
+from algos.batched_sac import SeedBatchedSAC
 from suite.batched import check_seed_batch, train_seed_batched
 from suite.errors import InvalidActionError, SuiteError
 from suite.registry import TASKS, register_task
@@ -306,20 +307,20 @@ def test_jobs_that_differ_in_more_than_the_seed_are_refused(other, message):
 
 def test_other_algorithms_and_empty_batches_are_refused():
     with pytest.raises(SuiteError, match="cannot be seed-batched"):
-        check_seed_batch([Job("random-length-test", "sac-lag", 0)])
+        check_seed_batch([Job("random-length-test", "ppo-lag", 0)])
     with pytest.raises(SuiteError, match="at least one job"):
         check_seed_batch([])
 
 
 def test_a_non_finite_action_is_refused(monkeypatch):
-    policy_actions = suite.batched._policy_actions
+    act = SeedBatchedSAC.act
 
-    def diverged(members, learner, active, act_dim):
-        actions = policy_actions(members, learner, active, act_dim)
-        actions[active[-1]] = np.full(act_dim, np.nan, dtype=np.float32)
+    def diverged(self, obs, active):
+        actions = act(self, obs, active)
+        actions[active[-1]] = np.nan
         return actions
 
-    monkeypatch.setattr(suite.batched, "_policy_actions", diverged)
+    monkeypatch.setattr(SeedBatchedSAC, "act", diverged)
     with pytest.raises(InvalidActionError, match="non-finite action"):
         train_seed_batched(_jobs("random-length-test", (0, 1)))
 

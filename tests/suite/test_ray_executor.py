@@ -13,7 +13,7 @@ ray = pytest.importorskip("ray")
 
 from algos.random_policy import RandomPolicy
 from suite.errors import InvalidActionError, SuiteError
-from suite.executors import JobFailed, LocalExecutor
+from suite.executors import JobFailed, LocalExecutor, SeedBatch
 from suite.ray_executor import RayExecutor
 from suite.registry import ALGORITHMS, register_algorithm
 from suite.runner import Job
@@ -89,6 +89,21 @@ def test_ray_gives_the_same_records_and_progress_as_local(executor):
         assert got.env_steps == expected.env_steps
         # Every episode was relayed, before the job's result.
         assert [event for seen, event in events if seen == job] == [*expected.episodes, "result"]
+
+
+def test_a_seed_batch_on_ray_gives_the_local_batch_records(executor):
+    """A SeedBatch unit is one Ray task; each member comes back as its own job, with
+    the records of the same batch run locally and every episode relayed."""
+    batch = SeedBatch(tuple(grid()[:2]))
+    local = dict(LocalExecutor(workers=1).run([batch], lambda *event: None))
+    events = []
+    remote = dict(executor.run([batch], lambda job, record, rate: events.append(job)))
+    assert set(remote) == set(batch.jobs)
+    for job in batch.jobs:
+        assert remote[job].execution == local[job].execution == "seed-batch of 2"
+        assert remote[job].episodes == local[job].episodes
+        assert remote[job].diagnostics == local[job].diagnostics
+        assert events.count(job) == len(local[job].episodes) == 2
 
 
 def test_failures_come_back_as_their_exceptions_and_the_others_finish(executor):

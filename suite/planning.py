@@ -1,0 +1,125 @@
+"""How a grid's pending jobs become work units: seed batches where they pay, in a good order.
+
+Jobs that differ only in their seed, of an algorithm with a seed-batched class
+(:func:`suite.batched.seed_batched_class`), train together as one
+:class:`~suite.executors.SeedBatch` of at most ``max_members`` seeds: one
+process and one core for K seeds, in well under K times one seed's time.
+Where that would leave cores idle (fewer units than workers), the largest
+batches are split until every worker has a unit. Tasks whose env cannot be
+pickled are not batched while checkpoints are on (a batch checkpoints
+mid-episode, so it saves its envs; see :mod:`suite.batched`). Jobs whose
+checkpoint is a seed batch's (an interrupted grid) form that batch again, so
+it resumes.
+
+Units are ordered longest first (the classic longest-processing-time rule,
+which keeps the last core from finishing long after the others): a unit's
+cost is estimated from the wall time of finished runs of its algorithm on
+its task in the store, scaled by its budget and by K^0.5 for a batch of K
+(measured: 5 seeds take about 2x one).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+from suite.batched import env_snapshots_supported, seed_batched_class
+from suite.executors import SeedBatch, Unit, unit_jobs
+from suite.runner import Job, ResolvedJob
+
+# (task id, algorithm id) -> wall seconds per training episode of its finished
+# runs, or None where nothing is known
+CostLookup = Callable[[str, str], float | None]
+
+
+def plan_units(
+    resolved: Sequence[ResolvedJob],
+    *,
+    max_members: int,
+    workers: int,
+    checkpoints: bool,
+    known_cost: CostLookup | None = None,
+    saved_batch: Callable[[ResolvedJob], str | None] | None = None,
+) -> tuple[list[Unit], list[str]]:
+    """The units to run, longest first, and notes for the user (jobs left unbatched and why).
+
+    ``saved_batch`` names the checkpointed seed batch a job belongs to (or None)."""
+    notes: list[str] = []
+    groups: dict[tuple, list[ResolvedJob]] = {}
+    singles: list[ResolvedJob] = []
+    refused_tasks: set[str] = set()
+    for item in resolved:
+        job = item.job
+        batchable = max_members > 1 and seed_batched_class(job.algorithm) is not None
+        if batchable and checkpoints and not env_snapshots_supported(job.task):
+            batchable = False
+            refused_tasks.add(job.task)
+        if batchable:
+            key = (job.task, job.algorithm, job.variant, job.episodes, job.overrides)
+            groups.setdefault(key, []).append(item)
+        else:
+            singles.append(item)
+    for task in sorted(refused_tasks):
+        notes.append(
+            f"{task}: not seed-batched, since its env cannot be pickled for a batch's "
+            "checkpoints (--checkpoint-every 0 batches it, without checkpoints)"
+        )
+
+    batches: list[list[ResolvedJob]] = []
+    resumed: list[list[ResolvedJob]] = []  # interrupted batches: kept whole, to resume
+    for key, members in groups.items():
+        by_batch: dict[str, list[ResolvedJob]] = {}
+        for item in members:
+            name = saved_batch(item) if saved_batch else None
+            if name:
+                by_batch.setdefault(name, []).append(item)
+        resumed.extend(by_batch.values())
+        taken = {id(item) for group in by_batch.values() for item in group}
+        members = groups[key] = [item for item in members if id(item) not in taken]
+        if not members:
+            continue
+        chunks = math.ceil(len(members) / max_members)
+        size = math.ceil(len(members) / chunks)
+        batches.extend(members[start : start + size] for start in range(0, len(members), size))
+    # Fewer units than workers: split the largest batches so no core idles.
+    while len(batches) + len(resumed) + len(singles) < workers:
+        largest = max(batches, key=len, default=None)
+        if largest is None or len(largest) < 2:
+            break
+        batches.remove(largest)
+        half = math.ceil(len(largest) / 2)
+        batches.extend([largest[:half], largest[half:]])
+
+    batches = resumed + batches
+    units: list[tuple[float, int, Unit]] = []
+    for order, members in enumerate(batches):
+        unit: Unit = (
+            SeedBatch(tuple(item.job for item in members)) if len(members) > 1 else members[0].job
+        )
+        units.append((_cost(members[0], len(members), known_cost), order, unit))
+    for order, item in enumerate(singles, start=len(batches)):
+        units.append((_cost(item, 1, known_cost), order, item.job))
+    units.sort(key=lambda entry: (-entry[0], entry[1]))
+    return [unit for _, _, unit in units], notes
+
+
+def _cost(item: ResolvedJob, members: int, known_cost: CostLookup | None) -> float:
+    """Relative cost of a unit: seconds where the store knows the algorithm, else a
+    millisecond per episode (so unknowns go after knowns, a batch before single seeds)."""
+    per_episode = known_cost(item.job.task, item.job.algorithm) if known_cost else None
+    return (per_episode or 1e-3) * item.task.episodes * math.sqrt(members)
+
+
+def describe(units: Sequence[Unit]) -> str:
+    """One line: how many batches of how many seeds, and single jobs."""
+    batches = [unit for unit in units if isinstance(unit, SeedBatch)]
+    singles = len(units) - len(batches)
+    seeds = sum(len(unit_jobs(unit)) for unit in batches)
+    return (
+        f"{len(units)} unit(s): {len(batches)} seed batch(es) of {seeds} job(s), "
+        f"{singles} single job(s)"
+    )
+
+
+def jobs_of(units: Sequence[Unit]) -> list[Job]:
+    return [job for unit in units for job in unit_jobs(unit)]

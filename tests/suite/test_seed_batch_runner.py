@@ -1,0 +1,217 @@
+"""Seed batches in the runner: planning (suite.planning), batch checkpoints and resume,
+the execution mode in the store, and `suite run` batching by default."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import gymnasium as gym
+import pytest
+
+import tests.suite.test_batched_training  # noqa: F401  (registers random-length-test)
+from suite.batched import train_seed_batched
+from suite.checkpoints import CheckpointDir
+from suite.cli import main
+from suite.driver import run_jobs
+from suite.errors import SuiteError
+from suite.executors import LocalExecutor, SeedBatch
+from suite.planning import plan_units
+from suite.progress import RunProgress
+from suite.registry import TASKS, register_task
+from suite.runner import Job, RunOptions, resolve
+from suite.store import ResultsStore
+from tests.tiny import TINY
+
+
+class UnpicklableEnv(gym.Wrapper):
+    """nav2d holding a lambda: like a PyBullet or MuJoCo world, it cannot be pickled."""
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(self) -> None:
+        import envs  # noqa: F401
+
+        super().__init__(gym.make("SafeNav2D-v0"))
+        self.native_handle = lambda: None
+
+
+ENV_ID = "SuiteTestUnpicklable-v0"
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point="tests.suite.test_seed_batch_runner:UnpicklableEnv")
+UNPICKLABLE = dataclasses.replace(
+    TASKS.get("nav2d"), id="unpicklable-test", env_id=ENV_ID, eval_episodes=0
+)
+if UNPICKLABLE.id not in TASKS.ids():
+    register_task(UNPICKLABLE)
+
+
+def _jobs(seeds, task="random-length-test", algorithm="sac", episodes=None):
+    return [
+        Job(task, algorithm, seed, episodes=episodes, overrides=TINY[algorithm]) for seed in seeds
+    ]
+
+
+def _outcome(result):
+    return result.episodes, result.diagnostics, result.evals, result.env_steps
+
+
+# -- planning ------------------------------------------------------------------------
+
+
+def _plan(jobs, **settings):
+    settings = {"max_members": 8, "workers": 1, "checkpoints": False, **settings}
+    return plan_units([resolve(job) for job in jobs], **settings)
+
+
+def _seeds(unit):
+    return [job.seed for job in unit.jobs] if isinstance(unit, SeedBatch) else unit.seed
+
+
+def test_seeds_of_one_job_form_one_batch_and_other_algorithms_run_alone():
+    jobs = _jobs(range(5)) + _jobs((0, 1), algorithm="ppo-lag")
+    units, notes = _plan(jobs)
+    assert [_seeds(unit) for unit in units] == [[0, 1, 2, 3, 4], 0, 1]
+    assert notes == []
+
+
+def test_batches_are_at_most_max_members_and_even():
+    units, _ = _plan(_jobs(range(7)), max_members=4)
+    assert [_seeds(unit) for unit in units] == [[0, 1, 2, 3], [4, 5, 6]]
+    units, _ = _plan(_jobs(range(5)), max_members=1)
+    assert [_seeds(unit) for unit in units] == [0, 1, 2, 3, 4]
+
+
+def test_batches_split_until_every_worker_has_a_unit():
+    units, _ = _plan(_jobs(range(5)), workers=2)
+    assert [_seeds(unit) for unit in units] == [[0, 1, 2], [3, 4]]
+    units, _ = _plan(_jobs((0, 1)), workers=4)  # no batch below one seed
+    assert sorted(_seeds(unit) for unit in units) == [0, 1]
+
+
+def test_units_run_longest_first_by_what_the_store_knows():
+    jobs = _jobs((0, 1)) + _jobs((0,), algorithm="ppo-lag") + _jobs((0,), algorithm="cpo")
+    costs = {("random-length-test", "cpo"): 10.0, ("random-length-test", "ppo-lag"): 1.0}
+    units, _ = _plan(jobs, known_cost=lambda task, algorithm: costs.get((task, algorithm)))
+    assert [_seeds(unit) for unit in units] == [0, 0, [0, 1]]
+    assert [unit.algorithm for unit in units[:2]] == ["cpo", "ppo-lag"]  # sac's cost unknown
+
+
+def test_an_unpicklable_env_is_not_batched_while_checkpoints_are_on():
+    jobs = _jobs((0, 1), task="unpicklable-test")
+    units, notes = _plan(jobs, checkpoints=True)
+    assert [_seeds(unit) for unit in units] == [0, 1]
+    assert len(notes) == 1 and "cannot be pickled" in notes[0] and "--checkpoint-every 0" in notes[0]
+    units, notes = _plan(jobs, checkpoints=False)
+    assert [_seeds(unit) for unit in units] == [[0, 1]] and notes == []
+
+
+def test_a_checkpointed_batch_is_planned_again_whole():
+    jobs = _jobs(range(4))
+    saved = {0: "b.pt", 2: "b.pt"}  # an interrupted batch of seeds 0 and 2
+    units, _ = _plan(jobs, saved_batch=lambda item: saved.get(item.job.seed))
+    assert sorted(map(str, (_seeds(unit) for unit in units))) == ["[0, 2]", "[1, 3]"]
+
+
+# -- checkpoints of a batch ------------------------------------------------------------
+
+
+class Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_batch_resumes_to_the_uninterrupted_result(tmp_path):
+    """Three members of different episode lengths, a checkpoint about every 2 episodes
+    per member (mid-episode for most of them), killed after 15 episodes in all: the
+    resumed batch ends with every member's records, diagnostics and held-out episodes
+    equal to the uninterrupted batch's, bit for bit."""
+    jobs = _jobs((0, 1, 2), episodes=10)
+    uninterrupted = train_seed_batched(jobs)
+    options = RunOptions(str(tmp_path), checkpoint_every=2, code_version="test")
+    seen = []
+
+    def die_after_fifteen(job, record, diagnostics, rate):
+        seen.append(job.seed)
+        if len(seen) == 15:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        train_seed_batched(jobs, die_after_fifteen, options)
+    keys = [resolve(job).key for job in jobs]
+    directory = CheckpointDir(tmp_path)
+    assert directory.load_batch(keys, "test") is not None
+    saved = [directory.episodes(key) for key in keys]
+    assert sum(saved) >= 12 and all(0 < done < 10 for done in saved)  # mid-run for each
+
+    resumed = train_seed_batched(jobs, None, options)
+    assert [_outcome(result) for result in resumed] == [_outcome(r) for r in uninterrupted]
+    assert all(any(result.diagnostics) for result in resumed)
+
+
+def test_a_batch_checkpoint_of_another_version_restarts_the_batch(tmp_path):
+    jobs = _jobs((0, 1), episodes=4)
+    options = RunOptions(str(tmp_path), checkpoint_every=1, code_version="old")
+    with pytest.raises(Interrupted):
+        train_seed_batched(jobs, _raise_after(5), options)
+    keys = [resolve(job).key for job in jobs]
+    assert CheckpointDir(tmp_path).load_batch(keys, "new") is None
+    assert not list(tmp_path.glob("*.pt")) and not list(tmp_path.glob("*.json"))
+
+
+def _raise_after(episodes):
+    seen = []
+
+    def on_episode(job, record, diagnostics, rate):
+        seen.append(job)
+        if len(seen) == episodes:
+            raise Interrupted
+
+    return on_episode
+
+
+def test_a_batch_of_an_unpicklable_env_refuses_checkpoints():
+    options = RunOptions("/nonexistent", checkpoint_every=1, code_version="test")
+    with pytest.raises(SuiteError, match="cannot be pickled.*--seed-batch 1"):
+        train_seed_batched(_jobs((0, 1), task="unpicklable-test"), None, options)
+
+
+# -- the driver and the CLI ------------------------------------------------------------
+
+
+def test_the_driver_stores_each_member_as_its_own_run_with_its_execution(tmp_path):
+    jobs = _jobs((0, 1, 2), episodes=3)
+    expected = train_seed_batched(jobs)
+    with ResultsStore.open(tmp_path / "r.db") as store, RunProgress() as progress:
+        summary = run_jobs(
+            [resolve(job) for job in jobs], store, LocalExecutor(workers=1), progress,
+            seed_batch=8,
+        )
+        assert sorted(job.seed for job in summary.finished) == [0, 1, 2]
+        runs = store.runs()
+        assert [(run.key.seed, run.execution) for run in runs] == [
+            (seed, "seed-batch of 3") for seed in (0, 1, 2)
+        ]
+        for run, result in zip(runs, expected):
+            assert store.episodes(run.run_id) == result.episodes
+            stored = store.evals(run.run_id)  # the evals table keeps no step counts
+            assert [(e.episode_return, e.length) for e in stored] == [
+                (e.episode_return, e.length) for e in result.evals
+            ]
+            assert run.env_steps == result.env_steps
+
+
+def test_suite_run_batches_seeds_by_default_and_not_with_seed_batch_1(tmp_path, capsys):
+    settings = ["--set", "warmup_steps=64", "--set", "batch_size=32",
+                "--set", "actor_hidden=[16]", "--set", "critic_hidden=[16]"]  # TINY_SAC
+    common = ["run", "--task", "random-length-test", "--algo", "sac", "--seeds", "0-1",
+              "--episodes", "2", "--workers", "1", *settings]
+    assert main([*common, "--db", str(tmp_path / "a.db")]) == 0
+    assert main([*common, "--db", str(tmp_path / "b.db"), "--seed-batch", "1"]) == 0
+    with ResultsStore.open(tmp_path / "a.db") as store:
+        assert {run.execution for run in store.runs()} == {"seed-batch of 2"}
+    with ResultsStore.open(tmp_path / "b.db") as store:
+        assert {run.execution for run in store.runs()} == {"single"}
+    assert "1 seed batch(es) of 2 job(s)" in capsys.readouterr().err
+    assert main([*common, "--db", str(tmp_path / "c.db"), "--seed-batch", "0"]) == 2
+    assert "--seed-batch must be at least 1" in capsys.readouterr().err
+
