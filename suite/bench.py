@@ -42,6 +42,9 @@ asserted on in tests.
   by default, learned twice, which gives its learning period), each repeat
   trains whole episodes covering at least ``train_steps`` env steps and at
   least one learning period, so an on-policy window holds a rollout update.
+- **batch** (``batch`` rows): K seeds of each seed-batchable algorithm
+  trained as one batched ensemble, as a multiple of one seed's time
+  (:mod:`suite.bench_batch`); these are ratios already, with no baseline ratio.
 
 Torch runs on one thread, as the runner sets it for every job.
 """
@@ -74,7 +77,7 @@ from suite.runner import Job, code_version, make_env, resolve
 from suite.seeding import run_seeds
 from suite.types import EpisodeRecord, Transition
 
-SECTIONS = ("envs", "algos", "train")
+SECTIONS = ("envs", "algos", "train", "batch")
 BASELINE_ENV_ID = "SafeNav2D-v0"
 BENCH_TASK = "nav2d"
 CSV_COLUMNS = ("kind", "name", "variant", "metric", "median", "unit", "ratio_to_baseline",
@@ -101,6 +104,10 @@ class Budget:
     train_steps: int = 1200  # env steps per training repeat, at least (whole episodes)
     train_episode_steps: int | None = None  # None: the task's episodes (300 steps)
     train_warmup_updates: int = 2  # learned update()s before timing; 2 give the period
+    # The batch section (suite.bench_batch): K seeds batched against one, short runs
+    batch_members: int = 5
+    batch_episodes: int = 6
+    batch_warmup_steps: int = 256
 
     def with_repeats(self, repeats: int) -> Budget:
         return dataclasses.replace(
@@ -116,6 +123,7 @@ QUICK_BUDGET = Budget(
     env_seconds=0.0, env_episodes=0.1,
     update_seconds=0.0,
     train_steps=50, train_episode_steps=50, train_warmup_updates=1,
+    batch_members=2, batch_episodes=1, batch_warmup_steps=256,
 )
 
 
@@ -130,6 +138,7 @@ class Row:
     unit: str
     rates: tuple[float, ...]  # one per repeat
     note: str = ""
+    relative: bool = True  # a rate, so given as a ratio to the baseline too (not a ratio itself)
 
     @property
     def median(self) -> float:
@@ -158,7 +167,7 @@ class BenchReport:
         return statistics.median(self.baseline_start + self.baseline_end)
 
     def ratio(self, row: Row) -> float:
-        return row.median / self.baseline
+        return row.median / self.baseline if row.relative else math.nan
 
     def baseline_row(self) -> Row:
         return Row("baseline", BASELINE_ENV_ID, "unwrapped", "env_steps_per_second",
@@ -488,6 +497,13 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
             measurements.append(Measurement(
                 "train", f"{algorithm_id} training on {BENCH_TASK}",
                 lambda algorithm_id=algorithm_id: measure_training(algorithm_id, budget)))
+    if "batch" in sections:
+        from suite.bench_batch import batch_ids, measure_seed_batch
+
+        for algorithm_id in batch_ids():
+            measurements.append(Measurement(
+                "batch", f"{algorithm_id}: {budget.batch_members} seeds batched vs 1",
+                lambda algorithm_id=algorithm_id: measure_seed_batch(algorithm_id, budget)))
     return measurements, skipped
 
 
@@ -601,6 +617,7 @@ SECTION_TITLES = {
     "env": "Envs: env steps per second, random actions",
     "update": f"Updates: learning update() calls per second on {BENCH_TASK} (full default configs)",
     "train": f"Training: env steps per second of suite.rollout.train on {BENCH_TASK}, learning included",
+    "batch": "Seed batches: time of K seeds trained as one batched ensemble / time of one seed",
 }
 
 
@@ -620,9 +637,13 @@ def markdown(report: BenchReport) -> str:
                   "| name | variant | metric | median | unit | x baseline | repeats | note |",
                   "|---|---|---|---:|---|---:|---:|---|"]
         lines += [f"| {row.name} | {row.variant} | {row.metric} | {format_number(row.median)} | "
-                  f"{row.unit} | {report.ratio(row):.3g} | {len(row.rates)} | {row.note} |"
+                  f"{row.unit} | {_ratio_text(report, row)} | {len(row.rates)} | {row.note} |"
                   for row in of_kind]
     return "\n".join(lines) + "\n"
+
+
+def _ratio_text(report: BenchReport, row: Row) -> str:
+    return f"{report.ratio(row):.3g}" if row.relative else "-"
 
 
 def check_writable(out_dir: str | Path) -> None:

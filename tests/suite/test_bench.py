@@ -18,7 +18,7 @@ from suite import bench
 from suite.cli import main
 from tests.tiny import TINY
 
-SECTIONS = "envs,algos,train"
+SECTIONS = "envs,algos,train,batch"
 
 
 def installed_env_ids() -> list[str]:
@@ -93,9 +93,23 @@ def test_values_are_finite_positive_and_ratios_are_value_over_baseline(quick_run
     for row in rows:
         median, ratio = float(row["median"]), float(row["ratio_to_baseline"])
         assert math.isfinite(median) and median > 0, row
+        assert int(row["repeats"]) >= 1
+        if row["kind"] == "batch":  # a ratio of times itself: no baseline ratio
+            assert math.isnan(ratio), row
+            continue
         # Both rounded to 6 significant digits in the file.
         assert ratio == pytest.approx(median / baseline, rel=1e-5), row
-        assert int(row["repeats"]) >= 1
+
+
+def test_every_seed_batchable_algorithm_has_batch_rows(quick_run):
+    from suite.batched import seed_batched_algorithms
+
+    _, rows, _, printed, _ = quick_run
+    batch = {(row["name"], row["metric"]) for row in rows if row["kind"] == "batch"}
+    assert seed_batched_algorithms(), "no algorithm is seed-batchable"
+    for algorithm in seed_batched_algorithms():
+        assert (algorithm, "wall_time_ratio") in batch and (algorithm, "cpu_time_ratio") in batch
+    assert "## Seed batches" in printed
 
 
 def test_repeated_rates_warms_up_then_times_equal_repeats():
