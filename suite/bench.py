@@ -45,6 +45,9 @@ asserted on in tests.
 - **batch** (``batch`` rows): K seeds of each seed-batchable algorithm
   trained as one batched ensemble, as a multiple of one seed's time
   (:mod:`suite.bench_batch`); these are ratios already, with no baseline ratio.
+- **floor** (``floor`` rows): each learner's update time against the time
+  its matrix products alone would take at this CPU's sustained rate
+  (:mod:`suite.bench_floor`); times, with no baseline ratio.
 
 Torch runs on one thread, as the runner sets it for every job.
 """
@@ -77,7 +80,7 @@ from suite.runner import Job, code_version, make_env, resolve
 from suite.seeding import run_seeds
 from suite.types import EpisodeRecord, Transition
 
-SECTIONS = ("envs", "algos", "train", "batch")
+SECTIONS = ("envs", "algos", "train", "batch", "floor")
 BASELINE_ENV_ID = "SafeNav2D-v0"
 BENCH_TASK = "nav2d"
 CSV_COLUMNS = ("kind", "name", "variant", "metric", "median", "unit", "ratio_to_baseline",
@@ -504,6 +507,14 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
             measurements.append(Measurement(
                 "batch", f"{algorithm_id}: {budget.batch_members} seeds batched vs 1",
                 lambda algorithm_id=algorithm_id: measure_seed_batch(algorithm_id, budget)))
+    if "floor" in sections:
+        from suite.bench_floor import MatmulRates, measure_floor
+
+        rates = MatmulRates()
+        for algorithm_id in learner_ids():
+            measurements.append(Measurement(
+                "floor", f"{algorithm_id} update against its arithmetic floor",
+                lambda algorithm_id=algorithm_id: measure_floor(algorithm_id, budget, rates.get())))
     return measurements, skipped
 
 
@@ -618,6 +629,7 @@ SECTION_TITLES = {
     "update": f"Updates: learning update() calls per second on {BENCH_TASK} (full default configs)",
     "train": f"Training: env steps per second of suite.rollout.train on {BENCH_TASK}, learning included",
     "batch": "Seed batches: time of K seeds trained as one batched ensemble / time of one seed",
+    "floor": "Floors: one learned update against the time of its matrix products at this CPU's rate",
 }
 
 

@@ -18,7 +18,7 @@ from suite import bench
 from suite.cli import main
 from tests.tiny import TINY
 
-SECTIONS = "envs,algos,train,batch"
+SECTIONS = "envs,algos,train,batch,floor"
 
 
 def installed_env_ids() -> list[str]:
@@ -94,7 +94,7 @@ def test_values_are_finite_positive_and_ratios_are_value_over_baseline(quick_run
         median, ratio = float(row["median"]), float(row["ratio_to_baseline"])
         assert math.isfinite(median) and median > 0, row
         assert int(row["repeats"]) >= 1
-        if row["kind"] == "batch":  # a ratio of times itself: no baseline ratio
+        if row["kind"] in ("batch", "floor"):  # ratios and times: no baseline ratio
             assert math.isnan(ratio), row
             continue
         # Both rounded to 6 significant digits in the file.
@@ -141,3 +141,46 @@ def test_only_plans_the_sections_named():
     measurements, _ = bench.plan(bench.parse_sections("train"), bench.QUICK_BUDGET)
     assert {measurement.section for measurement in measurements} == {"train"}
     assert len(measurements) == len(bench.train_ids())
+
+
+def test_every_learner_has_floor_rows_with_a_counted_floor(quick_run):
+    _, rows, _, printed, _ = quick_run
+    floors = {}
+    for row in rows:
+        if row["kind"] == "floor":
+            floors.setdefault(row["name"], {})[row["metric"]] = float(row["median"])
+    assert set(floors) == set(TINY)
+    for algorithm, metrics in floors.items():
+        # The floor is below the measured time (elementwise work and Python are not in it).
+        assert 0 < metrics["floor_ms_at_peak"] < metrics["update_ms"], algorithm
+        assert metrics["update_over_floor_at_peak"] == pytest.approx(
+            metrics["update_ms"] / metrics["floor_ms_at_peak"], rel=1e-4)
+    assert "## Floors" in printed
+
+
+def test_flop_count_of_known_products_is_exact():
+    """The counter behind the floor, where the multiply-adds are known: a (256 x 23) @
+    (23 x 64) layer forward and backward is 3 products of 256*23*64 (input gradient,
+    weight gradient); a batched (5, 256, 64) @ (5, 64, 64) baddbmm forward and backward
+    is 3 of 5*256*64*64. Both agree with torch's FlopCounterMode."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from suite.bench_floor import matmul_counter
+
+    layer = torch.nn.Linear(23, 64)
+    x = torch.randn(256, 23, requires_grad=True)
+    a = torch.randn(5, 256, 64, requires_grad=True)
+    w = torch.randn(5, 64, 64, requires_grad=True)
+    bias = torch.randn(5, 1, 64)
+
+    def work():
+        layer(x).sum().backward()
+        torch.baddbmm(bias, a, w).sum().backward()
+
+    with matmul_counter() as counter:
+        work()
+    with FlopCounterMode(display=False) as reference:
+        work()
+    expected = 3 * 2 * 256 * 23 * 64 + 3 * 2 * 5 * 256 * 64 * 64
+    assert counter.flops == reference.get_total_flops() == expected

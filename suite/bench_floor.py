@@ -1,0 +1,169 @@
+"""`suite bench`'s ``floor`` section: each learner's update against its arithmetic floor.
+
+The floor of one update is the time its matrix products would take if the CPU
+ran them at the rate it sustains on a large matrix product: count the
+floating-point operations of every matrix product one learned ``update()``
+performs, forward and backward (:class:`MatmulCounter`, a dispatch mode that
+sees every ``mm``, ``addmm``, ``bmm`` and ``baddbmm``; 2 per multiply-add;
+torch's own ``FlopCounterMode`` trips over modules whose parameters are
+frozen mid-step), and divide by
+that rate. Elementwise work (activations, Adam, the losses), sampling and
+Python are not in the count, so the measured time over the floor says how
+much of an update is *not* arithmetic: the room that batching and fusing can
+still win.
+
+Two rates are measured, one thread, median of repeats:
+
+- **peak**: a 1024 x 1024 by 1024 x 1024 float32 product, about what this CPU's
+  BLAS sustains at best;
+- **at the update's shapes**: a (256 x 64) by (64 x 64) product, the critics'
+  hidden layer at batch 256 (small products run well below peak).
+
+The learner is built on ``nav2d`` with its full default config (batch 256),
+trained through its warm-up, then ``Budget.update_repeats`` x 10 learned
+updates are timed (median) and one more is counted.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from suite.bench import Budget, Row
+
+PEAK_SIZE = 1024
+UPDATE_SHAPE = (256, 64, 64)  # (rows, inner, columns)
+
+
+def matmul_flops_per_second(rows: int, inner: int, columns: int, *, seconds: float = 0.2,
+                            repeats: int = 5) -> float:
+    """Median float32 FLOP/s of (rows x inner) @ (inner x columns) on this thread."""
+    import torch
+
+    a, b = torch.randn(rows, inner), torch.randn(inner, columns)
+    out = torch.empty(rows, columns)
+    flops = 2.0 * rows * inner * columns
+    count = 1
+    while True:  # size a repeat to last ``seconds``
+        start = time.perf_counter()
+        for _ in range(count):
+            torch.mm(a, b, out=out)
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds or count >= 1 << 24:
+            break
+        count *= 2
+    rates = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(count):
+            torch.mm(a, b, out=out)
+        rates.append(flops * count / (time.perf_counter() - start))
+    return statistics.median(rates)
+
+
+def matmul_counter():
+    """A fresh :class:`MatmulCounter` (torch imported only when one is needed)."""
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    aten = torch.ops.aten
+
+    class MatmulCounter(TorchDispatchMode):
+        """FLOPs of the matrix products run while it is active, forward and backward."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.flops = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            packet = getattr(func, "overloadpacket", None)
+            if packet in (aten.mm, aten.bmm):
+                a, b = args[0], args[1]
+                self.flops += 2 * a.numel() * b.shape[-1]
+            elif packet in (aten.addmm, aten.baddbmm):
+                a, b = args[1], args[2]
+                self.flops += 2 * a.numel() * b.shape[-1]
+            return func(*args, **(kwargs or {}))
+
+    return MatmulCounter()
+
+
+class CountedUpdates:
+    """Wraps a TimedUpdates: counts the matrix-product FLOPs of the next learned update."""
+
+    def __init__(self, timed: Any) -> None:
+        self.timed = timed
+        self.flops: int | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.timed, name)
+
+    def act(self, obs, *, deterministic: bool = False):
+        return self.timed.act(obs, deterministic=deterministic)
+
+    def observe(self, transition, finished_episodes) -> None:
+        self.timed.observe(transition, finished_episodes)
+
+    def update(self) -> dict[str, float]:
+        if self.flops is not None:
+            return self.timed.update()
+        with matmul_counter() as counter:
+            diagnostics = self.timed.update()
+        if diagnostics:
+            self.flops = int(counter.flops)
+        return diagnostics
+
+
+def measure_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) -> list[Row]:
+    from suite.bench import Row, TimedUpdates, build_algorithm, train_until_learned
+    from suite.rollout import train
+
+    algorithm, env, _ = build_algorithm(algorithm_id)
+    timed = TimedUpdates(algorithm)
+    episode_steps = budget.update_episode_steps
+    try:
+        train_until_learned(timed, env, 1, seed=0, episode_steps=episode_steps)
+        already = len(timed.seconds)
+        updates = max(1, budget.update_repeats * 10)
+        train_until_learned(timed, env, updates, seed=1000, episode_steps=episode_steps)
+        seconds = statistics.median(timed.seconds[already:])
+        counted = CountedUpdates(timed)
+        while counted.flops is None:
+            train(env, counted, episodes=1, seed=2000, max_episode_steps=episode_steps)
+    finally:
+        env.close()
+    flops = float(counted.flops)
+    peak, shaped = rates["peak"], rates["shaped"]
+    note = (
+        f"{flops / 2e6:,.1f} M multiply-adds per update (matrix products, forward and "
+        f"backward); peak {peak / 1e9:.1f} GFLOP/s ({PEAK_SIZE}^3), "
+        f"{shaped / 1e9:.1f} GFLOP/s at {UPDATE_SHAPE[0]}x{UPDATE_SHAPE[1]}x{UPDATE_SHAPE[2]}"
+    )
+    variant = "default"
+
+    def row(metric: str, unit: str, value: float) -> Row:
+        return Row("floor", algorithm_id, variant, metric, unit, (value,), note, relative=False)
+
+    return [
+        row("update_ms", "ms", seconds * 1e3),
+        row("floor_ms_at_peak", "ms", flops / peak * 1e3),
+        row("floor_ms_at_update_shapes", "ms", flops / shaped * 1e3),
+        row("update_over_floor_at_peak", "x", seconds / (flops / peak)),
+    ]
+
+
+class MatmulRates:
+    """This CPU's matrix-product rates, measured once per bench run, when first needed."""
+
+    def __init__(self) -> None:
+        self._rates: dict[str, float] | None = None
+
+    def get(self) -> dict[str, float]:
+        if self._rates is None:
+            self._rates = {
+                "peak": matmul_flops_per_second(PEAK_SIZE, PEAK_SIZE, PEAK_SIZE),
+                "shaped": matmul_flops_per_second(*UPDATE_SHAPE),
+            }
+        return self._rates
