@@ -75,6 +75,7 @@ register_algorithm(
         "alpha log pi - Q_r + lam Q_c, lam by projected ascent on each episode's cost rate (SPEC 4.3)"
     ),
     variants={"cost-min": {"cost_aggregation": "min"}},
+    seed_batched="algos.batched_sac_lag:SeedBatchedSACLagrangian",
 )
 register_algorithm(
     "sac-lag-single",
@@ -84,6 +85,7 @@ register_algorithm(
         "SAC-Lagrangian, the study's form: one twin critic on the penalised reward r - lam c, "
         "the multiplier of sac-lag (the critic of DS-AHP-SAC's no-ds ablation; SPEC 4.3)"
     ),
+    seed_batched="algos.batched_sac_lag:SeedBatchedSACLagrangian",
 )
 register_algorithm(
     "cvpo",

@@ -328,3 +328,22 @@ def test_a_non_finite_action_is_refused(monkeypatch):
 def test_a_missing_cost_is_refused():
     with pytest.raises(InvalidActionError, match="info\\['cost'\\]"):
         train_seed_batched(_jobs("random-length-no-cost-test", (0, 1)))
+
+
+# -- every seed-batchable algorithm, through the trainer ---------------------------------
+
+
+@pytest.mark.parametrize("algorithm", suite.batched.seed_batched_algorithms())
+def test_every_batched_algorithm_agrees_with_its_unbatched_runs(algorithm):
+    """Through train_seed_batched (the registry's seed-batched class): three members
+    finishing at different steps, each agreeing with execute() for its seed to rounding
+    over all 20 episodes, learning in most of them."""
+    jobs = [Job("random-length-test", algorithm, seed, overrides=TINY[algorithm])
+            for seed in (0, 1, 2)]
+    batched = train_seed_batched(jobs)
+    assert len({result.env_steps for result in batched}) == 3
+    for job, mine in zip(jobs, batched):
+        theirs = execute(job)
+        assert sum(1 for diagnostics in theirs.diagnostics if diagnostics) >= 10
+        _assert_results_close(mine, theirs)
+        assert mine.execution == "seed-batch of 3"

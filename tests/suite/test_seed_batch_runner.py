@@ -10,7 +10,7 @@ import gymnasium as gym
 import pytest
 
 import tests.suite.test_batched_training  # noqa: F401  (registers random-length-test)
-from suite.batched import train_seed_batched
+from suite.batched import seed_batched_algorithms, train_seed_batched
 from suite.checkpoints import CheckpointDir
 from suite.cli import main
 from suite.driver import run_jobs
@@ -143,6 +143,19 @@ def test_an_interrupted_batch_resumes_to_the_uninterrupted_result(tmp_path):
     saved = [directory.episodes(key) for key in keys]
     assert sum(saved) >= 12 and all(0 < done < 10 for done in saved)  # mid-run for each
 
+    resumed = train_seed_batched(jobs, None, options)
+    assert [_outcome(result) for result in resumed] == [_outcome(r) for r in uninterrupted]
+    assert all(any(result.diagnostics) for result in resumed)
+
+
+@pytest.mark.parametrize("algorithm", seed_batched_algorithms())
+def test_every_batched_algorithm_resumes_exactly(tmp_path, algorithm):
+    jobs = _jobs((0, 1), algorithm=algorithm, episodes=8)
+    uninterrupted = train_seed_batched(jobs)
+    options = RunOptions(str(tmp_path), checkpoint_every=2, code_version="test")
+    with pytest.raises(Interrupted):
+        train_seed_batched(jobs, _raise_after(11), options)
+    assert CheckpointDir(tmp_path).load_batch([resolve(job).key for job in jobs], "test")
     resumed = train_seed_batched(jobs, None, options)
     assert [_outcome(result) for result in resumed] == [_outcome(r) for r in uninterrupted]
     assert all(any(result.diagnostics) for result in resumed)
