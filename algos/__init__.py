@@ -49,6 +49,7 @@ register_algorithm(
         "matrix-mild": {"comparison_matrix": MATRIX_MILD},
         "matrix-strong": {"comparison_matrix": MATRIX_STRONG},
     },
+    seed_batched="algos.batched_ds_ahp_sac:SeedBatchedDSAHPSAC",
 )
 register_algorithm(
     "ppo-lag",
