@@ -519,6 +519,8 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
 
 
 def measure_baseline(budget: Budget) -> tuple[float, ...]:
+    import envs  # noqa: F401  (registers the baseline's id, whatever sections run)
+
     env = gym.make(BASELINE_ENV_ID).unwrapped
     try:
         steps = episode_length(env)

@@ -137,6 +137,21 @@ def test_bad_options_are_one_line_errors(argv, message, capsys, tmp_path):
     assert not (tmp_path / "bench").exists()
 
 
+def test_a_run_of_one_section_alone_measures_its_baseline(tmp_path):
+    """The baseline's env id is registered whatever sections run (a bare `--only
+    floor` once failed: only the envs section imported the suite's envs)."""
+    code = ("import sys; from suite.cli import main; "
+            f"sys.exit(main(['bench', '--quick', '--only', 'floor', '--out', {str(tmp_path)!r}]))")
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True,
+                          text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "## Floors" in (tmp_path / "bench.md").read_text()
+
+
 def test_only_plans_the_sections_named():
     measurements, _ = bench.plan(bench.parse_sections("train"), bench.QUICK_BUDGET)
     assert {measurement.section for measurement in measurements} == {"train"}
