@@ -59,6 +59,7 @@ register_algorithm(
         "Lagrange multiplier on the episode cost (SPEC 4.4); variant pid: Stooke et al.'s PID form"
     ),
     variants={"pid": {"multiplier": "pid"}},
+    relative_cost=0.3,  # per-run training time on nav2d: 43 s against SAC's 161 s
 )
 register_algorithm(
     "cpo",
@@ -67,6 +68,7 @@ register_algorithm(
         "Constrained Policy Optimization: trust region KL <= 0.01 by conjugate gradient, the "
         "dual solution of the constrained step, infeasible recovery, line search (SPEC 4.5)"
     ),
+    relative_cost=0.45,  # 69 s per nav2d run against SAC's 161 s
 )
 register_algorithm(
     "sac-lag",
@@ -96,4 +98,5 @@ register_algorithm(
         "exp((Q_r - lam Q_c) / eta) from the convex dual under a KL bound, M-step weighted "
         "maximum likelihood with decoupled mean/covariance trust regions (SPEC 4.6)"
     ),
+    relative_cost=7.0,  # its update: 29 ms against SAC's 4.2 ms (suite bench, floor)
 )

@@ -14,8 +14,9 @@ it resumes.
 Units are ordered longest first (the classic longest-processing-time rule,
 which keeps the last core from finishing long after the others): a unit's
 cost is estimated from the wall time of finished runs of its algorithm on
-its task in the store, scaled by its budget and by K^0.5 for a batch of K
-(measured: 5 seeds take about 2x one).
+its task in the store (else from the registry's ``relative_cost`` hint),
+scaled by its budget and by K^0.5 for a batch of K (measured: 5 seeds take
+about 2x one).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from collections.abc import Callable, Sequence
 
 from suite.batched import env_snapshots_supported, seed_batched_class
 from suite.executors import SeedBatch, Unit, unit_jobs
+from suite.registry import ALGORITHMS
 from suite.runner import Job, ResolvedJob
 
 # (task id, algorithm id) -> wall seconds per training episode of its finished
@@ -104,10 +106,13 @@ def plan_units(
 
 
 def _cost(item: ResolvedJob, members: int, known_cost: CostLookup | None) -> float:
-    """Relative cost of a unit: seconds where the store knows the algorithm, else a
-    millisecond per episode (so unknowns go after knowns, a batch before single seeds)."""
+    """Relative cost of a unit: seconds where the store knows the algorithm on the task,
+    else the registry's hint (relative to SAC) times a millisecond per episode, so
+    units the store knows go first, and among the others the heavy algorithms."""
     per_episode = known_cost(item.job.task, item.job.algorithm) if known_cost else None
-    return (per_episode or 1e-3) * item.task.episodes * math.sqrt(members)
+    if per_episode is None:
+        per_episode = 1e-3 * ALGORITHMS.get(item.job.algorithm).relative_cost
+    return per_episode * item.task.episodes * math.sqrt(members)
 
 
 def describe(units: Sequence[Unit]) -> str:

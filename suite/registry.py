@@ -42,6 +42,9 @@ class AlgorithmEntry:
     # The class that trains several seeds of it as one batched ensemble
     # (suite.types.SeedBatchedAlgorithm), or None where there is none.
     seed_batched_entry_point: str | None = None
+    # Its training time per episode relative to SAC's, as measured: only a hint for
+    # ordering a grid's work where the results store has no runs of it yet.
+    relative_cost: float = 1.0
 
     def load(self) -> type:
         return load_entry_point(self.entry_point)
@@ -123,10 +126,13 @@ def register_algorithm(
     description: str,
     variants: Mapping[str, Mapping[str, Any]] | None = None,
     seed_batched: str | None = None,
+    relative_cost: float = 1.0,
 ) -> None:
     variants = dict(variants or {})
     if DEFAULT_VARIANT in variants:
         raise SuiteError(f"variant name {DEFAULT_VARIANT!r} is reserved (it means no overrides)")
     ALGORITHMS.register(
-        algorithm_id, AlgorithmEntry(algorithm_id, entry_point, description, variants, seed_batched)
+        algorithm_id, AlgorithmEntry(
+            algorithm_id, entry_point, description, variants, seed_batched, relative_cost
+        )
     )

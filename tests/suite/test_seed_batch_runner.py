@@ -95,6 +95,12 @@ def test_units_run_longest_first_by_what_the_store_knows():
     units, _ = _plan(jobs, known_cost=lambda task, algorithm: costs.get((task, algorithm)))
     assert [_seeds(unit) for unit in units] == [0, 0, [0, 1]]
     assert [unit.algorithm for unit in units[:2]] == ["cpo", "ppo-lag"]  # sac's cost unknown
+    # With nothing in the store, the registry's hints: CVPO (7x SAC) before SAC, SAC's
+    # batch before single PPO-Lag seeds (0.3x).
+    jobs = _jobs((0,), algorithm="ppo-lag") + _jobs((0, 1)) + _jobs((0,), algorithm="cvpo")
+    units, _ = _plan(jobs)
+    assert [_seeds(unit) for unit in units] == [0, [0, 1], 0]
+    assert units[0].algorithm == "cvpo" and units[2].algorithm == "ppo-lag"
 
 
 def test_an_unpicklable_env_is_not_batched_while_checkpoints_are_on():
