@@ -347,3 +347,18 @@ def test_every_batched_algorithm_agrees_with_its_unbatched_runs(algorithm):
         assert sum(1 for diagnostics in theirs.diagnostics if diagnostics) >= 10
         _assert_results_close(mine, theirs)
         assert mine.execution == "seed-batch of 3"
+
+
+@pytest.mark.parametrize("algorithm", suite.batched.seed_batched_algorithms())
+def test_a_members_run_does_not_depend_on_how_many_share_its_batch(algorithm):
+    """Seeds 0 and 1 in a batch of 2 and in a batch of 4: bit-equal runs, so a grid's
+    results do not depend on how the planner cut its batches (K >= 2; a single seed
+    runs unbatched, through suite.runner.execute)."""
+    def batch(seeds):
+        jobs = [Job("random-length-test", algorithm, seed, overrides=TINY[algorithm])
+                for seed in seeds]
+        return train_seed_batched(jobs)
+
+    pair, four = batch((0, 1)), batch((0, 1, 2, 3))
+    assert [_as_tuple(result) for result in pair] == [_as_tuple(result) for result in four[:2]]
+    assert any(pair[0].diagnostics)
