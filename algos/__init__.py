@@ -99,4 +99,5 @@ register_algorithm(
         "maximum likelihood with decoupled mean/covariance trust regions (SPEC 4.6)"
     ),
     relative_cost=7.0,  # its update: 29 ms against SAC's 4.2 ms (suite bench, floor)
+    seed_batched="algos.batched_cvpo:SeedBatchedCVPO",
 )

@@ -63,7 +63,7 @@ everything it produces is discarded.
 
 **Numerics.** Warm-up (no learning) is bit-equal to the unbatched run. After
 that member k agrees with the unbatched run to float32 rounding, not bit for
-bit: the batched products and fused Adam round differently (see
+bit: the batched products round differently (see
 :mod:`algos.common.ensemble`, "Numerics"); since W depends on the TD errors
 and the tiers on the rewards, a run's discrete draws can in principle part
 from the unbatched run's once those differences grow.
@@ -87,8 +87,9 @@ the slice-wise EMA update 20 % less than ``update_td_errors``; ``truncated``,
 which the learner never reads, is not gathered. One fused H = 4 critic and
 one ensemble per stream (two H = 2) take the same time, within 1 %; a
 transposed (features-major) critic layout was 10 % slower in the whole step.
-The rest is :mod:`algos.batched_sac`'s (fused Adam, the closed-form
-temperature gradient, gradients zeroed in place).
+The rest is :mod:`algos.batched_sac`'s (the closed-form temperature
+gradient, gradients zeroed in place; Adam is
+:func:`algos.common.ensemble.member_adam`, the unbatched run's).
 """
 
 from __future__ import annotations
@@ -119,6 +120,7 @@ from algos.common.ensemble import (
     BatchedQEnsemble,
     BatchedSquashedGaussianActor,
     build_members,
+    member_adam,
     polyak_update_,
 )
 from algos.common.lagrange import LagrangeMultiplier
@@ -366,18 +368,15 @@ class BatchedDSAHPSACLearner:
         self._target_parameters = list(self.critic_target.parameters())
         # Fused Adam over the stacked tensors: K independent Adams (elementwise),
         # each step one kernel; equal to the default to float32 rounding.
-        self.actor_optimizer = torch.optim.Adam(
-            self.actor.parameters(), lr=config.actor_lr, fused=True
-        )
-        self.critic_optimizer = torch.optim.Adam(
-            self._critic_parameters, lr=config.critic_lr, fused=True
-        )
+        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = member_adam(
+            self._critic_parameters, lr=config.critic_lr)
         initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
         self.log_alpha = torch.full(
             (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
         )
         self.alpha_optimizer = (
-            torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)
+            member_adam([self.log_alpha], lr=config.alpha_lr)
             if config.autotune_alpha
             else None
         )

@@ -29,7 +29,9 @@ thread CPU time over 400 interleaved repeats on a shared 2-core Xeon;
 K = 1 through :mod:`algos.sac` 4.6 ms; K = 5 here 8.5 ms (1.8-1.9x); the
 plain batched version (default Adam, ReLU out of place, alpha by autograd,
 gradients set to None) 10.1 ms (2.1-2.2x). What bought the difference:
-``fused=True`` Adam (about -0.9 ms), in-place ReLU (-0.7 ms), gradients zeroed
+``fused=True`` Adam (about -0.9 ms; since given back, see
+:func:`algos.common.ensemble.member_adam`: it made a member's run depend on
+K), in-place ReLU (-0.7 ms), gradients zeroed
 in place (-0.3 ms), alpha's closed-form gradient (-0.25 ms), one ``cat`` of the
 expanded critic input (-0.2 ms), and, process-wide,
 :func:`algos.common.ensemble.keep_freed_memory` (-0.1 to -0.9 ms). About half
@@ -58,6 +60,7 @@ from algos.common.ensemble import (
     BatchedQEnsemble,
     BatchedSquashedGaussianActor,
     build_members,
+    member_adam,
     polyak_update_,
 )
 from algos.common.networks import (
@@ -241,15 +244,9 @@ class BatchedSACLearner:
         self._critic_parameters = list(self.critic.parameters())
         self._target_parameters = list(self.critic_target.parameters())
         # One Adam per network over the stacked tensors is K independent Adams
-        # (elementwise; see algos.common.ensemble). ``fused`` runs each step as
-        # one kernel (3-4x faster than the default per-tensor loop on CPU); it
-        # agrees with the default to float32 rounding, not bit for bit.
-        self.actor_optimizer = torch.optim.Adam(
-            self.actor.parameters(), lr=config.actor_lr, fused=True
-        )
-        self.critic_optimizer = torch.optim.Adam(
-            self._critic_parameters, lr=config.critic_lr, fused=True
-        )
+        # (elementwise), in the unbatched run's implementation (member_adam).
+        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
 
         # alpha_k = exp(log_alpha[k]); Adam over the (K,) tensor is K scalar Adams.
         initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
@@ -257,7 +254,7 @@ class BatchedSACLearner:
             (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
         )
         self.alpha_optimizer = (
-            torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)
+            member_adam([self.log_alpha], lr=config.alpha_lr)
             if config.autotune_alpha
             else None
         )

@@ -55,7 +55,7 @@ the actor, the reward twin and then the cost twin are built, so member k's
 initial weights are bit-equal to the unbatched run's; the action-noise,
 update-noise and replay-sampling generators); warm-up actions come from
 ``rngs[k]`` itself. Once learning starts, member k agrees with the unbatched
-run to float32 rounding (batched products and fused Adam round differently).
+run to float32 rounding (the batched products round differently).
 
 **Finished members** (``finish``): the final actor is copied out (what
 ``policy`` acts with); the slot goes on computing on an all-zero mini-batch
@@ -69,9 +69,11 @@ time over interleaved repeats on a shared, loaded 2-core Xeon;
 ``pytest -m slow -s tests/algos/test_batched_sac_lag.py`` prints them):
 ``sac-lag`` K = 1 through :mod:`algos.sac_lag` 6.4-7.6 ms, K = 5 here
 11.6-13.7 ms (1.6-1.9x); ``sac-lag-single`` K = 1 5.0-5.3 ms, K = 5 8.9-9.4 ms
-(1.75-1.8x). Beyond :mod:`algos.batched_sac`'s measures (fused Adam, in-place
-activations, closed-form alpha gradient), what bought time here (0.6-1.1 ms):
-alpha's Adam as a group of the actor's fused Adam (one optimiser step fewer),
+(1.75-1.8x), measured with fused Adam, since replaced by
+:func:`algos.common.ensemble.member_adam` (K-independence; a few % back).
+Beyond :mod:`algos.batched_sac`'s measures (in-place activations,
+closed-form alpha gradient), what bought time here (0.6-1.1 ms): alpha's
+Adam as a group of the actor's Adam (one optimiser step fewer),
 gradients zeroed by one ``torch._foreach_zero_`` over lists kept from the
 start (``Optimizer.zero_grad`` regroups them every call), the step's noise
 drawn straight into one preallocated tensor, and the mini-batch gathered into
@@ -110,6 +112,7 @@ from algos.common.ensemble import (
     BatchedQEnsemble,
     BatchedSquashedGaussianActor,
     build_members,
+    member_adam,
     polyak_update_,
 )
 from algos.common.lagrange import LagrangeMultiplier
@@ -220,11 +223,9 @@ class BatchedSACLagrangianLearner:
         self.critic_target = target_copy(self.critic)
         self._critic_parameters = list(self.critic.parameters())
         self._target_parameters = list(self.critic_target.parameters())
-        # fused: one kernel per step; elementwise, so K independent Adams (and, over the
-        # four heads, the unbatched reward and cost critics' two Adams at one lr).
-        self.critic_optimizer = torch.optim.Adam(
-            self._critic_parameters, lr=config.critic_lr, fused=True
-        )
+        # Elementwise, so K independent Adams (and, over the four heads, the unbatched
+        # reward and cost critics' two Adams at one lr).
+        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
         # alpha_k = exp(log_alpha[k]), (K,). Its Adam is a second parameter group of the
         # actor's (its own lr, its own moments: the same K scalar Adams as the unbatched
         # Temperature's), so that one optimiser step moves both: log_alpha's gradient is
@@ -237,7 +238,7 @@ class BatchedSACLagrangianLearner:
         actor_groups = [{"params": list(self.actor.parameters()), "lr": config.actor_lr}]
         if config.autotune_alpha:
             actor_groups.append({"params": [self.log_alpha], "lr": config.alpha_lr})
-        self.actor_optimizer = torch.optim.Adam(actor_groups, fused=True)
+        self.actor_optimizer = member_adam(actor_groups)
         # Gradients live in place from the start and are zeroed by one foreach call
         # (Optimizer.zero_grad regroups the tensors by device and dtype every call).
         self._critic_gradients = _zero_gradients(self._critic_parameters)

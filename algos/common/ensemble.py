@@ -654,6 +654,19 @@ def soft_update_ensemble(target: nn.Module, source: nn.Module, tau: float) -> No
 # The allocator
 # ---------------------------------------------------------------------------
 
+def member_adam(params, **settings) -> torch.optim.Adam:
+    """Adam over stacked member tensors: K independent Adams (it is elementwise), in the
+    unbatched runs' own implementation (torch's single-tensor Adam, the CPU default).
+
+    Not ``fused=True``, although it is faster (about 0.2-0.9 ms a step): the fused
+    CPU kernel rounds its vectorised body and its scalar tail loop differently, and
+    which of a member's entries fall in the tail depends on K, so a member's run
+    would depend on how many seeds share its batch (found in CVPO by the K = 2 vs
+    K = 4 test: 12 of 40 000 element updates differed).
+    """
+    return torch.optim.Adam(params, foreach=False, **settings)
+
+
 # glibc's mallopt parameters (malloc.h).
 _M_TRIM_THRESHOLD = -1
 _M_TOP_PAD = -2

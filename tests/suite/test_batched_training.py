@@ -107,8 +107,24 @@ def _jobs(task: str, seeds, overrides=TINY_SAC, episodes=None) -> list[Job]:
     return [Job(task, "sac", seed, episodes=episodes, overrides=overrides) for seed in seeds]
 
 
-def _assert_results_close(batched, unbatched, rtol=1e-4, atol=1e-5):
-    """Equal lengths and flags; returns, costs and diagnostics to float32 rounding."""
+# Diagnostics compared more loosely, and why: CVPO's E-step dual is solved by SLSQP,
+# whose stopping point moves with rounding-level changes of its inputs (an unbatched
+# run with its critics scaled by 1 + 1e-7 moves as much; tests/algos/test_batched_cvpo.py):
+# (rel, abs) per key.
+LOOSE_DIAGNOSTICS = {
+    "cvpo": {
+        "dual_iterations": (0.0, 1.0),
+        "alpha_sigma": (1e-3, 1e-2),
+        **{key: (1e-2, 1e-3)
+           for key in ("eta", "lam", "e_step_kl", "weights_entropy", "weighted_q_cost")},
+    },
+}
+
+
+def _assert_results_close(batched, unbatched, rtol=1e-4, atol=1e-5, loose=None):
+    """Equal lengths and flags; returns, costs and diagnostics to float32 rounding
+    (the keys of ``loose`` within their own (rel, abs))."""
+    loose = loose or {}
     assert len(batched.episodes) == len(unbatched.episodes)
     for mine, theirs in zip(batched.episodes, unbatched.episodes):
         assert (mine.episode, mine.length, mine.total_steps, mine.success) == (
@@ -123,7 +139,8 @@ def _assert_results_close(batched, unbatched, rtol=1e-4, atol=1e-5):
     for mine, theirs in zip(batched.diagnostics, unbatched.diagnostics):
         assert mine.keys() == theirs.keys()
         for key in mine:
-            assert math.isclose(mine[key], theirs[key], rel_tol=rtol, abs_tol=atol), key
+            rel, tolerance = loose.get(key, (rtol, atol))
+            assert math.isclose(mine[key], theirs[key], rel_tol=rel, abs_tol=tolerance), key
     assert batched.env_steps == unbatched.env_steps
 
 
@@ -345,7 +362,7 @@ def test_every_batched_algorithm_agrees_with_its_unbatched_runs(algorithm):
     for job, mine in zip(jobs, batched):
         theirs = execute(job)
         assert sum(1 for diagnostics in theirs.diagnostics if diagnostics) >= 10
-        _assert_results_close(mine, theirs)
+        _assert_results_close(mine, theirs, loose=LOOSE_DIAGNOSTICS.get(algorithm))
         assert mine.execution == "seed-batch of 3"
 
 
