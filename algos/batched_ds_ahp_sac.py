@@ -27,7 +27,7 @@ member holding both streams (heads 0, 1 the navigation twin, 2, 3 the safety
 twin; H = 2, the single stream, in no-ds), so each of a step's three critic
 passes, (s', a') on the targets, (s, a) and (s, a~), is one fused pass over
 K * H networks. Heads share nothing but their input, so the streams stay
-independent networks. One fused Adam over all heads is the unbatched run's
+independent networks. One Adam over all heads is the unbatched run's
 one Adam over both streams (Adam is elementwise).
 
 **Member k is the unbatched run with rng ``rngs[k]``.** From ``rngs[k]``
@@ -39,7 +39,7 @@ generator, the update-noise generator and the replay-sampling generator;
 warm-up actions are then drawn from ``rngs[k]`` itself. Per gradient step
 member k draws, as the unbatched step does and in its order, from its
 sampling generator the tier counts ~ Multinomial(B, W_k) and each tier's rows
-(:func:`sample_tiered_indices`, :meth:`TieredReplay.sample`'s draws), and from
+(:meth:`TieredReplay.draw_indices`, :meth:`TieredReplay.sample`'s draws), and from
 its update generator the noise of a' ~ pi(.|s'), then that of a~ ~ pi(.|s).
 Each member has its own :class:`~algos.common.tiered_replay.TieredReplay` (its
 tiers, r30 window, TD-error EMAs, W recomputed every ``weight_interval`` of
@@ -139,6 +139,7 @@ from algos.ds_ahp_sac import (
     DSAHPSACConfig,
     absolute_td_error,
     aggregate_twin,
+    make_tiered_replay,
     penalised_reward,
     safety_target,
 )
@@ -214,30 +215,6 @@ def member_dual_stream_actor_losses(
 # ---------------------------------------------------------------------------
 
 
-def sample_tiered_indices(
-    replay: TieredReplay, batch_size: int, rng: np.random.Generator, *, progress: float
-) -> tuple[np.ndarray, list[np.ndarray | None]]:
-    """The draws of :meth:`TieredReplay.sample`, without its gather.
-
-    Recomputes W every ``weight_interval``-th draw (the first included) at
-    ``progress``, counts one draw, then draws from ``rng`` exactly what
-    ``sample`` draws, in its order: the tier counts (4,) ~ Multinomial(B, W),
-    then each non-empty count's storage indices in that tier (None where a
-    count is 0). The rows, tier A's first, are those ``sample`` returns.
-    """
-    if len(replay) == 0:
-        raise ValueError("cannot sample from an empty tiered replay")
-    if replay.draws % replay.weight_interval == 0:
-        replay.weights, replay.betas = replay.compute_weights(progress)
-    replay.draws += 1
-    counts = rng.multinomial(int(batch_size), replay.weights)  # (4,)
-    indices = [
-        buffer.sample_indices(int(count), rng) if count > 0 else None
-        for buffer, count in zip(replay.buffers, counts, strict=True)
-    ]
-    return counts, indices
-
-
 def gather_tiered_rows(
     replay: TieredReplay,
     counts: np.ndarray,
@@ -288,30 +265,6 @@ def update_tier_td_emas(replay: TieredReplay, counts: np.ndarray, td_errors: np.
             replay.td_ema[tier] = batch_mean
             replay.td_sampled[tier] = True
         start = end
-
-
-def tiered_replay(
-    config: DSAHPSACConfig, obs_dim: int, act_dim: int, safety_urgency: Sequence[float]
-) -> TieredReplay:
-    """The tiered replay ``DSAHPSAC.__init__`` builds from ``config``."""
-    return TieredReplay(
-        obs_dim,
-        act_dim,
-        safety_urgency=safety_urgency,
-        tier_capacity=config.tier_capacity,
-        reward_window=config.reward_window,
-        reward_percentile=config.reward_percentile,
-        td_ema_rate=config.td_ema_rate,
-        weight_interval=config.weight_interval,
-        beta1_initial=config.beta1_initial,
-        beta1_final=config.beta1_final,
-        beta3_initial=config.beta3_initial,
-        beta3_final=config.beta3_final,
-        weighting=config.replay_weighting,
-        static_criteria=config.static_criteria,
-        use_importance_weights=config.importance_weights,
-        importance_exponent=config.importance_exponent,
-    )
 
 
 # ---------------------------------------------------------------------------
@@ -541,7 +494,7 @@ class SeedBatchedDSAHPSAC:
             network_seeds=[stream.network_seed for stream in streams],
         )
         self.replays = [
-            tiered_replay(config, self.obs_dim, self.act_dim, self.ahp.weights)
+            make_tiered_replay(config, self.obs_dim, self.act_dim, self.ahp.weights)
             for _ in range(self.members)
         ]
         self.multipliers = [
@@ -708,8 +661,8 @@ class SeedBatchedDSAHPSAC:
         lams = [self.lam(k) for k in range(self.members)]
         for k in members:
             replay = self.replays[k]
-            counts, indices = sample_tiered_indices(
-                replay, batch_size, self._sample_rngs[k], progress=self.progress(k)
+            counts, indices = replay.draw_indices(
+                batch_size, self._sample_rngs[k], progress=self.progress(k)
             )
             slot = {name: array[k] for name, array in self._batch_arrays.items()}
             gather_tiered_rows(replay, counts, indices, slot)

@@ -55,6 +55,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -371,6 +372,30 @@ class DSAHPSACConfig:
         return self.critic == "dual-stream"
 
 
+def make_tiered_replay(
+    config: DSAHPSACConfig, obs_dim: int, act_dim: int, safety_urgency: Sequence[float]
+) -> TieredReplay:
+    """The four-tier replay of one DS-AHP-SAC run (its seed-batched members use it too)."""
+    return TieredReplay(
+        obs_dim,
+        act_dim,
+        safety_urgency=safety_urgency,
+        tier_capacity=config.tier_capacity,
+        reward_window=config.reward_window,
+        reward_percentile=config.reward_percentile,
+        td_ema_rate=config.td_ema_rate,
+        weight_interval=config.weight_interval,
+        beta1_initial=config.beta1_initial,
+        beta1_final=config.beta1_final,
+        beta3_initial=config.beta3_initial,
+        beta3_final=config.beta3_final,
+        weighting=config.replay_weighting,
+        static_criteria=config.static_criteria,
+        use_importance_weights=config.importance_weights,
+        importance_exponent=config.importance_exponent,
+    )
+
+
 # ---------------------------------------------------------------------------
 # The algorithm
 # ---------------------------------------------------------------------------
@@ -466,24 +491,7 @@ class DSAHPSAC:
                 upper=config.multiplier_max,
             )
         )
-        self.replay = TieredReplay(
-            self.obs_dim,
-            self.act_dim,
-            safety_urgency=self.ahp.weights,
-            tier_capacity=config.tier_capacity,
-            reward_window=config.reward_window,
-            reward_percentile=config.reward_percentile,
-            td_ema_rate=config.td_ema_rate,
-            weight_interval=config.weight_interval,
-            beta1_initial=config.beta1_initial,
-            beta1_final=config.beta1_final,
-            beta3_initial=config.beta3_initial,
-            beta3_final=config.beta3_final,
-            weighting=config.replay_weighting,
-            static_criteria=config.static_criteria,
-            use_importance_weights=config.importance_weights,
-            importance_exponent=config.importance_exponent,
-        )
+        self.replay = make_tiered_replay(config, self.obs_dim, self.act_dim, self.ahp.weights)
 
         self.env_steps = 0  # transitions observed
         self.episodes_done = 0  # finished episodes observed

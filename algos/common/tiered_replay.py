@@ -347,16 +347,11 @@ class TieredReplay:
         Every ``weight_interval``-th call (the first included) recomputes W at
         ``progress`` first; the calls in between use the W held.
         """
-        if len(self) == 0:
-            raise ValueError("cannot sample from an empty tiered replay")
-        if self.draws % self.weight_interval == 0:
-            self.weights, self.betas = self.compute_weights(progress)
-        self.draws += 1
-        counts = rng.multinomial(int(batch_size), self.weights)  # (4,)
+        counts, indices = self.draw_indices(batch_size, rng, progress=progress)
         parts = [
-            (buffer, buffer.sample_indices(int(count), rng))
-            for buffer, count in zip(self.buffers, counts, strict=True)
-            if count > 0
+            (buffer, rows)
+            for buffer, rows in zip(self.buffers, indices, strict=True)
+            if rows is not None
         ]
         tier_index = np.repeat(np.arange(NUM_TIERS, dtype=np.int64), counts)  # (B,)
         weights = None
@@ -365,6 +360,29 @@ class TieredReplay:
                 importance_weights(tier_index, self.weights, self.sizes, self.importance_exponent)
             ).float()
         return TieredBatch(gather_batch(parts), tier_index, weights)
+
+    def draw_indices(
+        self, batch_size: int, rng: np.random.Generator, *, progress: float
+    ) -> tuple[np.ndarray, list[np.ndarray | None]]:
+        """The draws of :meth:`sample`, without its gather (seed-batched learners gather
+        many members' rows into one stacked batch themselves).
+
+        Recomputes W every ``weight_interval``-th draw (the first included) at
+        ``progress``, counts the draw, then draws from ``rng``, in this order, the
+        tier counts (4,) ~ Multinomial(batch_size, W) and each non-empty count's
+        storage indices in its tier (None where a count is 0).
+        """
+        if len(self) == 0:
+            raise ValueError("cannot sample from an empty tiered replay")
+        if self.draws % self.weight_interval == 0:
+            self.weights, self.betas = self.compute_weights(progress)
+        self.draws += 1
+        counts = rng.multinomial(int(batch_size), self.weights)  # (4,)
+        indices = [
+            buffer.sample_indices(int(count), rng) if count > 0 else None
+            for buffer, count in zip(self.buffers, counts, strict=True)
+        ]
+        return counts, indices
 
     def update_td_errors(self, tiers: np.ndarray, td_errors: np.ndarray) -> None:
         """Move each sampled tier's EMA towards the mean |TD error| of its rows; (B,) each."""

@@ -29,7 +29,6 @@ from algos.batched_ds_ahp_sac import (
     member_safety_targets,
     member_td_errors,
     member_twin_mse,
-    sample_tiered_indices,
     update_tier_td_emas,
 )
 from algos.common.ensemble import keep_freed_memory
@@ -284,7 +283,7 @@ def test_tiered_sampling_draws_what_tiered_replay_sample_draws(importance):
     rng, twin_rng = np.random.default_rng(3), np.random.default_rng(3)
     slot = {name: tensor.numpy()[1] for name, tensor in algorithm._batch_tensors.items()}
     for draw in range(7):  # W recomputed at draws 0, 3, 6 (progress moving)
-        counts, indices = sample_tiered_indices(replay, 64, rng, progress=draw / 10)
+        counts, indices = replay.draw_indices(64, rng, progress=draw / 10)
         gather_tiered_rows(replay, counts, indices, slot)
         expected = twin.sample(64, twin_rng, progress=draw / 10)
         for name in ("obs", "action", "reward", "cost", "next_obs", "terminated", "truncated"):
