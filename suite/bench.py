@@ -508,13 +508,19 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
                 "batch", f"{algorithm_id}: {budget.batch_members} seeds batched vs 1",
                 lambda algorithm_id=algorithm_id: measure_seed_batch(algorithm_id, budget)))
     if "floor" in sections:
-        from suite.bench_floor import MatmulRates, measure_floor
+        from suite.bench_batch import batch_ids
+        from suite.bench_floor import MatmulRates, measure_batched_floor, measure_floor
 
         rates = MatmulRates()
         for algorithm_id in learner_ids():
             measurements.append(Measurement(
                 "floor", f"{algorithm_id} update against its arithmetic floor",
                 lambda algorithm_id=algorithm_id: measure_floor(algorithm_id, budget, rates.get())))
+        for algorithm_id in batch_ids():
+            measurements.append(Measurement(
+                "floor", f"{algorithm_id}: {budget.batch_members} seeds' update against their floor",
+                lambda algorithm_id=algorithm_id: measure_batched_floor(
+                    algorithm_id, budget, rates.get())))
     return measurements, skipped
 
 

@@ -21,7 +21,10 @@ Two rates are measured, one thread, median of repeats:
 
 The learner is built on ``nav2d`` with its full default config (batch 256),
 trained through its warm-up, then ``Budget.update_repeats`` x 10 learned
-updates are timed (median) and one more is counted.
+updates are timed (median) and one more is counted. Algorithms with a
+seed-batched class are measured a second time as a batch of
+``Budget.batch_members`` seeds (``variant`` "K=5"): one update of all members
+against the floor of all members' products, which is what batching buys.
 """
 
 from __future__ import annotations
@@ -151,6 +154,74 @@ def measure_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) ->
         row("floor_ms_at_peak", "ms", flops / peak * 1e3),
         row("floor_ms_at_update_shapes", "ms", flops / shaped * 1e3),
         row("update_over_floor_at_peak", "x", seconds / (flops / peak)),
+    ]
+
+
+def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) -> list[Row]:
+    """One update of a seed batch (K = ``budget.batch_members``) against its floor."""
+    import numpy as np
+
+    from algos.common.ensemble import keep_freed_memory
+    from suite.batched import seed_batched_class
+    from suite.bench import BENCH_TASK, Row
+    from suite.runner import Job, make_env, resolve
+    from suite.seeding import run_seeds
+    from suite.types import Transition
+
+    keep_freed_memory()  # as suite.batched.train_seed_batched
+    members = budget.batch_members
+    resolved = resolve(Job(BENCH_TASK, algorithm_id, 0))
+    envs = [make_env(resolved.task) for _ in range(members)]
+    batched = seed_batched_class(algorithm_id)(
+        observation_space=envs[0].observation_space, action_space=envs[0].action_space,
+        task=resolved.task, config=resolved.config,
+        rngs=[run_seeds(seed).algorithm for seed in range(members)],
+    )
+    active = list(range(members))
+    obs = np.stack([env.reset(seed=seed)[0] for seed, env in enumerate(envs)]).astype(np.float32)
+    seconds: list[float] = []
+    flops: int | None = None
+    wanted = max(1, budget.update_repeats * 10)
+    episode_steps = [0] * members
+    try:
+        while len(seconds) < wanted or flops is None:
+            actions = np.asarray(batched.act(obs, active), dtype=np.float32)
+            for k, env in enumerate(envs):
+                next_obs, reward, terminated, truncated, info = env.step(actions[k])
+                episode_steps[k] += 1
+                truncated = truncated or episode_steps[k] >= budget.update_episode_steps
+                batched.observe(k, Transition(obs[k].copy(), actions[k], float(reward),
+                                              float(info["cost"]), next_obs, terminated,
+                                              truncated), [])
+                if terminated or truncated:
+                    next_obs, _ = env.reset()
+                    episode_steps[k] = 0
+                obs[k] = next_obs
+            if len(seconds) == wanted:  # then count one more
+                with matmul_counter() as counter:
+                    if batched.update(active)[0]:
+                        flops = int(counter.flops)
+                continue
+            start = time.thread_time()
+            learned = batched.update(active)[0]
+            if learned:
+                seconds.append(time.thread_time() - start)
+    finally:
+        for env in envs:
+            env.close()
+    update = statistics.median(seconds)
+    peak = rates["peak"]
+    note = (f"{members} seeds as one batch: {flops / 2e6:,.1f} M multiply-adds per update of all "
+            f"members; update in thread CPU time, median of {wanted}")
+    variant = f"K={members}"
+
+    def row(metric: str, unit: str, value: float) -> Row:
+        return Row("floor", algorithm_id, variant, metric, unit, (value,), note, relative=False)
+
+    return [
+        row("update_ms", "ms", update * 1e3),
+        row("floor_ms_at_peak", "ms", flops / peak * 1e3),
+        row("update_over_floor_at_peak", "x", update / (flops / peak)),
     ]
 
 

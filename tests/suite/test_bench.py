@@ -159,17 +159,30 @@ def test_only_plans_the_sections_named():
 
 
 def test_every_learner_has_floor_rows_with_a_counted_floor(quick_run):
+    from suite.batched import seed_batched_algorithms
+
     _, rows, _, printed, _ = quick_run
     floors = {}
     for row in rows:
         if row["kind"] == "floor":
-            floors.setdefault(row["name"], {})[row["metric"]] = float(row["median"])
-    assert set(floors) == set(TINY)
+            floors.setdefault((row["name"], row["variant"]), {})[row["metric"]] = float(
+                row["median"])
+    batched = f"K={bench.QUICK_BUDGET.batch_members}"
+    assert set(floors) == {(algorithm, "default") for algorithm in TINY} | {
+        (algorithm, batched) for algorithm in seed_batched_algorithms()}
     for algorithm, metrics in floors.items():
         # The floor is below the measured time (elementwise work and Python are not in it).
         assert 0 < metrics["floor_ms_at_peak"] < metrics["update_ms"], algorithm
         assert metrics["update_over_floor_at_peak"] == pytest.approx(
             metrics["update_ms"] / metrics["floor_ms_at_peak"], rel=1e-4)
+    members = bench.QUICK_BUDGET.batch_members
+    for algorithm in seed_batched_algorithms():
+        single = floors[(algorithm, "default")]["floor_ms_at_peak"]
+        together = floors[(algorithm, batched)]["floor_ms_at_peak"]
+        if algorithm == "cvpo":  # its batched critics take the obs part once per state
+            assert together < members * single, algorithm
+        else:  # K members' products: K times one member's
+            assert together == pytest.approx(members * single, rel=0.02), algorithm
     assert "## Floors" in printed
 
 
