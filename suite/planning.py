@@ -69,7 +69,7 @@ def plan_units(
 
     batches: list[list[ResolvedJob]] = []
     resumed: list[list[ResolvedJob]] = []  # interrupted batches: kept whole, to resume
-    for key, members in groups.items():
+    for members in groups.values():
         by_batch: dict[str, list[ResolvedJob]] = {}
         for item in members:
             name = saved_batch(item) if saved_batch else None
@@ -77,7 +77,7 @@ def plan_units(
                 by_batch.setdefault(name, []).append(item)
         resumed.extend(by_batch.values())
         taken = {id(item) for group in by_batch.values() for item in group}
-        members = groups[key] = [item for item in members if id(item) not in taken]
+        members = [item for item in members if id(item) not in taken]
         if not members:
             continue
         chunks = math.ceil(len(members) / max_members)
