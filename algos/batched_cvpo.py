@@ -165,7 +165,7 @@ from algos.common.ensemble import (
     member_adam,
     polyak_update_,
 )
-from algos.common.networks import ActionScale, TwinQ, target_copy
+from algos.common.networks import ActionScale, TwinQ, gradient_steps_due, target_copy
 from algos.common.seeding import load_streams_state, streams_state
 from algos.cvpo import (
     CholeskyGaussianActor,
@@ -936,16 +936,11 @@ class SeedBatchedCVPO:
     ) -> None:
         """As ``CVPO.observe``: store (action in the unit box), count, schedule updates."""
         state = self._members[member]
-        if not self.action_scale.is_unit:
-            transition = dataclasses.replace(
-                transition, action=self.action_scale.to_unit(transition.action)
-            )
+        transition = self.action_scale.unit_transition(transition)
         state.buffer.add(transition)
         state.env_steps += 1
         state.episodes_done += len(finished_episodes)
-        config = self.config
-        if state.env_steps >= config.warmup_steps and state.env_steps % config.update_every == 0:
-            state.pending_updates += config.gradient_steps
+        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
 
     def update(self, active: list[int]) -> list[dict[str, float]]:
         """As ``CVPO.update`` for every active member, their updates taken together."""

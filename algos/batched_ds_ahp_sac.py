@@ -95,7 +95,6 @@ gradient, gradients zeroed in place; Adam is
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -129,6 +128,7 @@ from algos.common.networks import (
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
+    gradient_steps_due,
     target_copy,
 )
 from algos.common.schedules import curriculum_lambda
@@ -592,10 +592,7 @@ class SeedBatchedDSAHPSAC:
     ) -> None:
         """As ``DSAHPSAC.observe`` for member ``member``: store in its tier, step its
         multiplier (no-ds, per episode), schedule its updates."""
-        if not self.action_scale.is_unit:
-            transition = dataclasses.replace(
-                transition, action=self.action_scale.to_unit(transition.action)
-            )
+        transition = self.action_scale.unit_transition(transition)
         self.replays[member].add(transition)
         self.env_steps[member] += 1
         self.episodes_done[member] += len(finished_episodes)
@@ -603,10 +600,7 @@ class SeedBatchedDSAHPSAC:
         if multiplier is not None and self.config.multiplier_cost == "episode":
             for record in finished_episodes:
                 multiplier.update(record.episode_cost / max(record.length, 1))
-        config = self.config
-        steps = self.env_steps[member]
-        if steps >= config.warmup_steps and steps % config.update_every == 0:
-            self._pending_updates[member] += config.gradient_steps
+        self._pending_updates[member] += gradient_steps_due(self.env_steps[member], self.config)
 
     def update(self, active: Sequence[int]) -> list[dict[str, float]]:
         """The gradient steps due, as ``DSAHPSAC.update`` per member: their mean

@@ -45,7 +45,6 @@ optimiser and activations, which an unbatched SAC could adopt too.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -68,6 +67,7 @@ from algos.common.networks import (
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
+    gradient_steps_due,
     target_copy,
 )
 from algos.common.seeding import derive_seed, load_streams_state, streams_state, torch_generator
@@ -474,16 +474,11 @@ class SeedBatchedSAC:
     ) -> None:
         """As ``SAC.observe``: store (action in the unit box), count, schedule updates."""
         state = self._members[member]
-        if not self.action_scale.is_unit:
-            transition = dataclasses.replace(
-                transition, action=self.action_scale.to_unit(transition.action)
-            )
+        transition = self.action_scale.unit_transition(transition)
         state.buffer.add(transition)
         state.env_steps += 1
         state.episodes_done += len(finished_episodes)
-        config = self.config
-        if state.env_steps >= config.warmup_steps and state.env_steps % config.update_every == 0:
-            state.pending_updates += config.gradient_steps
+        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
 
     def update(self, active: list[int]) -> list[dict[str, float]]:
         """As ``SAC.update`` for every active member, their gradient steps taken together."""

@@ -87,7 +87,6 @@ products (140 GFLOP/s on these shapes), most of the rest one pass each over
 from __future__ import annotations
 
 import copy
-import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -121,6 +120,7 @@ from algos.common.networks import (
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
+    gradient_steps_due,
     target_copy,
 )
 from algos.common.seeding import load_streams_state, streams_state
@@ -534,10 +534,7 @@ class SeedBatchedSACLagrangian:
         """As ``SACLagrangian.observe`` for one member: store (action in the unit box), count,
         step its multiplier on each finished episode's cost rate, schedule updates."""
         state = self._members[member]
-        if not self.action_scale.is_unit:
-            transition = dataclasses.replace(
-                transition, action=self.action_scale.to_unit(transition.action)
-            )
+        transition = self.action_scale.unit_transition(transition)
         state.buffer.add(transition)
         state.env_steps += 1
         state.episodes_done += len(finished_episodes)
@@ -545,8 +542,7 @@ class SeedBatchedSACLagrangian:
         if config.multiplier_cost == "episode":
             for record in finished_episodes:
                 state.step_multiplier(episode_cost_rate(record))
-        if state.env_steps >= config.warmup_steps and state.env_steps % config.update_every == 0:
-            state.pending_updates += config.gradient_steps
+        state.pending_updates += gradient_steps_due(state.env_steps, config)
 
     def update(self, active: Sequence[int]) -> list[dict[str, float]]:
         """As ``SACLagrangian.update`` for every active member, their gradient steps together."""

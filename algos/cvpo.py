@@ -106,7 +106,6 @@ iterations cost (B, A, A) work, not (B, K, A).
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -124,6 +123,7 @@ from algos.common.networks import (
     ActionScale,
     Activation,
     TwinQ,
+    gradient_steps_due,
     mlp,
     optimizer_step,
     soft_update,
@@ -703,16 +703,11 @@ class CVPO:
 
     def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
         """Store the transition (action in the unit box) and schedule updates."""
-        if not self.action_scale.is_unit:
-            transition = dataclasses.replace(
-                transition, action=self.action_scale.to_unit(transition.action)
-            )
+        transition = self.action_scale.unit_transition(transition)
         self.buffer.add(transition)
         self.env_steps += 1
         self.episodes_done += len(finished_episodes)
-        config = self.config
-        if self.env_steps >= config.warmup_steps and self.env_steps % config.update_every == 0:
-            self._pending_updates += config.gradient_steps
+        self._pending_updates += gradient_steps_due(self.env_steps, self.config)
 
     def update(self) -> dict[str, float]:
         """Take the updates that are due; their mean diagnostics, or {} if none."""

@@ -73,6 +73,7 @@ from algos.common.networks import (
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
+    gradient_steps_due,
     optimizer_step,
     parameter_list,
     soft_update,
@@ -545,19 +546,14 @@ class DSAHPSAC:
         In no-ds with ``multiplier_cost="episode"`` each finished episode's
         cost rate steps the multiplier.
         """
-        if not self.action_scale.is_unit:
-            transition = dataclasses.replace(
-                transition, action=self.action_scale.to_unit(transition.action)
-            )
+        transition = self.action_scale.unit_transition(transition)
         self.replay.add(transition)
         self.env_steps += 1
         self.episodes_done += len(finished_episodes)
         if self.multiplier is not None and self.config.multiplier_cost == "episode":
             for record in finished_episodes:
                 self.multiplier.update(record.episode_cost / max(record.length, 1))
-        config = self.config
-        if self.env_steps >= config.warmup_steps and self.env_steps % config.update_every == 0:
-            self._pending_updates += config.gradient_steps
+        self._pending_updates += gradient_steps_due(self.env_steps, self.config)
 
     def update(self) -> dict[str, float]:
         """Take the gradient steps that are due; their mean diagnostics, or {} if none."""

@@ -29,7 +29,6 @@ penalty.mean()``, since the expectation is linear.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -47,6 +46,7 @@ from algos.common.networks import (
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
+    gradient_steps_due,
     optimizer_step,
     parameter_list,
     soft_update,
@@ -300,16 +300,11 @@ class SAC:
 
     def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
         """Store the transition (action in the unit box) and schedule updates."""
-        if not self.action_scale.is_unit:
-            transition = dataclasses.replace(
-                transition, action=self.action_scale.to_unit(transition.action)
-            )
+        transition = self.action_scale.unit_transition(transition)
         self.buffer.add(transition)
         self.env_steps += 1
         self.episodes_done += len(finished_episodes)
-        config = self.config
-        if self.env_steps >= config.warmup_steps and self.env_steps % config.update_every == 0:
-            self._pending_updates += config.gradient_steps
+        self._pending_updates += gradient_steps_due(self.env_steps, self.config)
 
     def update(self) -> dict[str, float]:
         """Take the gradient steps that are due; their mean diagnostics, or {} if none."""

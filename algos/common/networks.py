@@ -19,10 +19,12 @@ which stays finite where tanh(u) rounds to +-1 in float32.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -311,3 +313,18 @@ class ActionScale:
             return env_action
         unit = (env_action - self.low) / self._half_range - 1.0
         return np.clip(unit, -1.0, 1.0).astype(np.float32)
+
+    def unit_transition(self, transition: Any) -> Any:
+        """The transition with its action in the unit box, as off-policy replays store it
+        (the transition itself where the env's box is the unit box)."""
+        if self.is_unit:
+            return transition
+        return dataclasses.replace(transition, action=self.to_unit(transition.action))
+
+
+def gradient_steps_due(env_steps: int, config: Any) -> int:
+    """The off-policy schedule (SAC and its kin, CVPO): ``config.gradient_steps`` at
+    every ``config.update_every``-th env step from ``config.warmup_steps`` on, else 0."""
+    if env_steps >= config.warmup_steps and env_steps % config.update_every == 0:
+        return config.gradient_steps
+    return 0
