@@ -166,7 +166,6 @@ from algos.common.ensemble import (
     polyak_update_,
 )
 from algos.common.networks import ActionScale, TwinQ, gradient_steps_due, target_copy
-from algos.common.seeding import load_streams_state, streams_state
 from algos.cvpo import (
     CholeskyGaussianActor,
     CVPOConfig,
@@ -1138,12 +1137,7 @@ class SeedBatchedCVPO:
                     "final_actor": (
                         None if state.final_actor is None else state.final_actor.state_dict()
                     ),
-                    **streams_state(
-                        rng=state.rng,
-                        sample_rng=state.streams.sample_rng,
-                        act_generator=state.streams.act_generator,
-                        update_generator=state.streams.update_generator,
-                    ),
+                    **state.streams.state(state.rng),
                 }
             )
         return copy.deepcopy(
@@ -1195,13 +1189,7 @@ class SeedBatchedCVPO:
             if saved["final_actor"] is not None:
                 member.final_actor = self.actor.member_actor(0)
                 member.final_actor.load_state_dict(saved["final_actor"])
-            load_streams_state(
-                saved,
-                rng=member.rng,
-                sample_rng=member.streams.sample_rng,
-                act_generator=member.streams.act_generator,
-                update_generator=member.streams.update_generator,
-            )
+            member.streams.load_state(saved, member.rng)
 
 
 def _zero_batch(batch_size: int, obs_dim: int, act_dim: int) -> Batch:

@@ -179,6 +179,25 @@ class MemberStreams:
     update_generator: torch.Generator
     sample_rng: np.random.Generator
 
+    def state(self, rng: np.random.Generator) -> dict[str, Any]:
+        """These streams and the member's own ``rng``, for a checkpoint (streams_state's keys)."""
+        return streams_state(
+            rng=rng,
+            sample_rng=self.sample_rng,
+            act_generator=self.act_generator,
+            update_generator=self.update_generator,
+        )
+
+    def load_state(self, saved: dict[str, Any], rng: np.random.Generator) -> None:
+        """Restore what :meth:`state` saved (``saved`` may hold other keys too)."""
+        load_streams_state(
+            saved,
+            rng=rng,
+            sample_rng=self.sample_rng,
+            act_generator=self.act_generator,
+            update_generator=self.update_generator,
+        )
+
 
 def sac_member_streams(rng: np.random.Generator) -> MemberStreams:
     """Draw from ``rng`` exactly what ``SAC.__init__`` draws, in the same order.
@@ -551,12 +570,7 @@ class SeedBatchedSAC:
                     "final_actor": (
                         None if state.final_actor is None else state.final_actor.state_dict()
                     ),
-                    **streams_state(
-                        rng=state.rng,
-                        sample_rng=state.streams.sample_rng,
-                        act_generator=state.streams.act_generator,
-                        update_generator=state.streams.update_generator,
-                    ),
+                    **state.streams.state(state.rng),
                 }
             )
         return copy.deepcopy(
@@ -606,10 +620,4 @@ class SeedBatchedSAC:
             if saved["final_actor"] is not None:
                 member.final_actor = self.learner.actor.member_actor(0)
                 member.final_actor.load_state_dict(saved["final_actor"])
-            load_streams_state(
-                saved,
-                rng=member.rng,
-                sample_rng=member.streams.sample_rng,
-                act_generator=member.streams.act_generator,
-                update_generator=member.streams.update_generator,
-            )
+            member.streams.load_state(saved, member.rng)

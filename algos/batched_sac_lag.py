@@ -123,7 +123,6 @@ from algos.common.networks import (
     gradient_steps_due,
     target_copy,
 )
-from algos.common.seeding import load_streams_state, streams_state
 from algos.ds_ahp_sac import aggregate_twin
 from algos.sac import soft_critic_target
 from algos.sac_lag import (
@@ -653,12 +652,7 @@ class SeedBatchedSACLagrangian:
                     "final_actor": (
                         None if state.final_actor is None else state.final_actor.state_dict()
                     ),
-                    **streams_state(
-                        rng=state.rng,
-                        sample_rng=state.streams.sample_rng,
-                        act_generator=state.streams.act_generator,
-                        update_generator=state.streams.update_generator,
-                    ),
+                    **state.streams.state(state.rng),
                 }
             )
         return copy.deepcopy(
@@ -712,10 +706,4 @@ class SeedBatchedSACLagrangian:
             if saved["final_actor"] is not None:
                 member.final_actor = learner.actor.member_actor(k)
                 member.final_actor.load_state_dict(saved["final_actor"])
-            load_streams_state(
-                saved,
-                rng=member.rng,
-                sample_rng=member.streams.sample_rng,
-                act_generator=member.streams.act_generator,
-                update_generator=member.streams.update_generator,
-            )
+            member.streams.load_state(saved, member.rng)
