@@ -28,7 +28,10 @@ EPISODES = 4
 # Tiny SAC (tests/tiny.py, TINY["sac"]) through the CLI: each job takes a few seconds.
 GRID = ["run", "--task", "nav2d", "--algo", "sac", "--seeds", SEEDS, "--episodes", str(EPISODES),
         "--set", "warmup_steps=64", "--set", "batch_size=32", "--set", "actor_hidden=[16]",
-        "--set", "critic_hidden=[16]", "--checkpoint-every", "1", "--workers", "2"]
+        "--set", "critic_hidden=[16]", "--checkpoint-every", "1", "--workers", "2",
+        # One job per unit, so runs finish one at a time and the kill can land between
+        # them (seed batches finish together; their resume: tests/suite/test_seed_batch_runner.py).
+        "--seed-batch", "1"]
 
 
 # `suite` with SIGINT handled as Python's default: a shell's background job (CI may be
