@@ -1,5 +1,10 @@
 """The suite's framework: registry, runner, results store, executors, CLI."""
 
+from suite import numerics
+
+# First, before anything imports NumPy or torch: their kernels are chosen as they load.
+numerics.pin()
+
 
 def _drop_unrelated_import_notice() -> None:
     """gymnasium-robotics (installed for Safety-Gymnasium) is loaded as a gymnasium plugin

@@ -57,6 +57,14 @@ _POLL_SECONDS = 0.2
 _INSTALL_HINT = "pip install -c constraints.txt -e '.[ray]' (or `make setup`)"
 
 
+def _with_pinned_numerics(runtime_env: dict[str, Any] | None) -> dict[str, Any]:
+    from suite.numerics import pinned_environment
+
+    settings = dict(runtime_env or {})
+    settings["env_vars"] = {**pinned_environment(), **settings.get("env_vars", {})}
+    return settings
+
+
 class RayExecutor:
     """Jobs as Ray tasks, one CPU each, on a local Ray instance or a Ray cluster."""
 
@@ -97,7 +105,9 @@ class RayExecutor:
             # progress display (a failed job's traceback comes back with its JobFailed).
             "logging_level": logging.ERROR,
             "log_to_driver": False,
-            "runtime_env": runtime_env,
+            # Workers start with the driver's pinned numerics (suite.numerics): they
+            # import NumPy before any suite code could set them.
+            "runtime_env": _with_pinned_numerics(runtime_env),
         }
         if address is None:
             # "local" rather than None: a RAY_ADDRESS in the environment must not turn
