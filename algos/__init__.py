@@ -28,7 +28,7 @@ register_algorithm(
     "sac",
     "algos.sac:SAC",
     description="Soft Actor-Critic, twin Q, auto-tuned temperature; ignores cost (SPEC 4.1)",
-    seed_batched="algos.batched_sac:SeedBatchedSAC",
+    batched=True,
 )
 register_algorithm(
     "ds-ahp-sac",
@@ -49,7 +49,7 @@ register_algorithm(
         "matrix-mild": {"comparison_matrix": MATRIX_MILD},
         "matrix-strong": {"comparison_matrix": MATRIX_STRONG},
     },
-    seed_batched="algos.batched_ds_ahp_sac:SeedBatchedDSAHPSAC",
+    batched=True,
 )
 register_algorithm(
     "ppo-lag",
@@ -78,17 +78,18 @@ register_algorithm(
         "alpha log pi - Q_r + lam Q_c, lam by projected ascent on each episode's cost rate (SPEC 4.3)"
     ),
     variants={"cost-min": {"cost_aggregation": "min"}},
-    seed_batched="algos.batched_sac_lag:SeedBatchedSACLagrangian",
+    batched=True,
 )
 register_algorithm(
     "sac-lag-single",
-    # A second class name only for its Config, whose default critic is "penalised-reward".
-    "algos.sac_lag:SACLagrangianSingle",
+    "algos.sac_lag:SACLagrangian",
+    # The same class; its config's default critic is "penalised-reward".
+    config="algos.sac_lag:SACLagrangianSingleConfig",
     description=(
         "SAC-Lagrangian, the study's form: one twin critic on the penalised reward r - lam c, "
         "the multiplier of sac-lag (the critic of DS-AHP-SAC's no-ds ablation; SPEC 4.3)"
     ),
-    seed_batched="algos.batched_sac_lag:SeedBatchedSACLagrangian",
+    batched=True,
 )
 register_algorithm(
     "cvpo",
@@ -99,5 +100,5 @@ register_algorithm(
         "maximum likelihood with decoupled mean/covariance trust regions (SPEC 4.6)"
     ),
     relative_cost=7.0,  # its update: 29 ms against SAC's 4.2 ms (suite bench, floor)
-    seed_batched="algos.batched_cvpo:SeedBatchedCVPO",
+    batched=True,
 )

@@ -1,4 +1,4 @@
-"""Constrained Variational Policy Optimization (CVPO), SPEC 4.6.
+"""Constrained Variational Policy Optimization (CVPO), SPEC 4.6: K seeds at once (one seed is K = 1).
 
 Liu, Cen, Isenbaev, Liu, Wu, Li and Zhao (2022), "Constrained Variational
 Policy Optimization for Safe Reinforcement Learning": safe RL as inference,
@@ -7,43 +7,43 @@ solved by expectation-maximisation in the style of MPO (Abdolmaleki et al.
 reward critic Q_r, a twin cost critic Q_c, their target copies and a target
 policy pi_old (a polyak copy of the actor pi_theta). The labels (4.6a)-(4.6k)
 are ours, under SPEC section 4.6. A mini-batch holds B states s from the
-replay; K actions a_k ~ pi_old(.|s) are drawn per state; done = terminated
-(a truncated step is bootstrapped through, for both critics); clip(a) clips
-an action to the unit box.
+replay; S actions a_j ~ pi_old(.|s) are drawn per state (``action_samples``);
+done = terminated (a truncated step is bootstrapped through, for both
+critics); clip(a) clips an action to the unit box.
 
 Policy evaluation (both critics, one Adam step each per update):
 
-    (4.6a) next value   V_r(s') = (1/K') sum_k min_i Q_r_targ^i(s', clip(a'_k)),
-                        V_c(s') = (1/K') sum_k agg_i Q_c_targ^i(s', clip(a'_k)),
-                        a'_k ~ pi_old(.|s'), k = 1..K' (``next_action_samples``)
+    (4.6a) next value   V_r(s') = (1/S') sum_j min_i Q_r_targ^i(s', clip(a'_j)),
+                        V_c(s') = (1/S') sum_j agg_i Q_c_targ^i(s', clip(a'_j)),
+                        a'_j ~ pi_old(.|s'), j = 1..S' (``next_action_samples``)
     (4.6b) targets      y_r = r + gamma (1 - done) V_r(s'),  y_c = c + gamma (1 - done) V_c(s')
     (4.6c) losses       sum_i MSE(Q_r^i(s, a), y_r),  sum_i MSE(Q_c^i(s, a), y_c)
 
 E-step (the paper's constrained E-step for the non-parametric variational
-distribution q, solved in its convex dual form): with Q_r(s, a_k) =
-min_i Q_r_targ^i(s, clip(a_k)) and Q_c(s, a_k) = agg_i Q_c_targ^i(s, clip(a_k)),
-both (B, K), and expectations under pi_old estimated over its K samples,
+distribution q, solved in its convex dual form): with Q_r(s, a_j) =
+min_i Q_r_targ^i(s, clip(a_j)) and Q_c(s, a_j) = agg_i Q_c_targ^i(s, clip(a_j)),
+both (B, S), and expectations under pi_old estimated over its S samples,
 
     (4.6d) primal       max_q E_s E_q[Q_r]  s.t.  E_s E_q[Q_c] <= q_c_limit,
                                                   E_s KL(q(.|s) || pi_old(.|s)) <= epsilon
     (4.6e) dual         g(eta, lam) = eta epsilon + lam q_c_limit
-                                      + eta mean_s log mean_k exp((Q_r - lam Q_c) / eta)
+                                      + eta mean_s log mean_j exp((Q_r - lam Q_c) / eta)
                         minimised over eta > 0, 0 <= lam <= lam_max (= 5.0, SPEC 4.6)
                         by scipy.optimize.minimize (SLSQP by default) with the
                         analytic gradient
-                            dg/d eta = epsilon - mean_s KL(q_s || uniform_K)
-                            dg/d lam = q_c_limit - mean_s sum_k q_sk Q_c(s, a_k)
+                            dg/d eta = epsilon - mean_s KL(q_s || uniform_S)
+                            dg/d lam = q_c_limit - mean_s sum_j q_sj Q_c(s, a_j)
                         so at an interior optimum the sample KL equals epsilon and
                         the q-weighted cost equals the limit; warm-started at the
                         previous (eta, lam)
-    (4.6f) weights      q_sk = exp((Q_r - lam Q_c) / eta) / sum_j exp((Q_r - lam Q_c)_j / eta),
-                        normalised over the K samples of each state (a softmax)
+    (4.6f) weights      q_sj = exp((Q_r - lam Q_c) / eta) / sum_l exp((Q_r - lam Q_c)_l / eta),
+                        normalised over the S samples of each state (a softmax)
 
 M-step (weighted maximum likelihood with MPO's decoupled trust regions): with
 pi_old = N(mu_old, Sigma_old) and pi_theta = N(mu, Sigma), all per state,
 
-    (4.6g) fit          J(theta) = mean_s sum_k q_sk [ log N(a_k; mu, Sigma_old)
-                                                       + log N(a_k; mu_old, Sigma) ]
+    (4.6g) fit          J(theta) = mean_s sum_j q_sj [ log N(a_j; mu, Sigma_old)
+                                                       + log N(a_j; mu_old, Sigma) ]
     (4.6h) trust        KL_mu    = mean_s KL(N(mu_old, Sigma_old) || N(mu, Sigma_old))
                                  = mean_s (mu - mu_old)^T Sigma_old^-1 (mu - mu_old) / 2   <= kl_mean
                         KL_Sigma = mean_s KL(N(mu_old, Sigma_old) || N(mu_old, Sigma))
@@ -61,6 +61,12 @@ One update does (4.6a-c), then (4.6d-f) against the target critics, then
 and weights, then (4.6k). Updates start after the warm-up (uniform random
 actions) and come every ``update_every`` env steps, as in SAC.
 
+Every member k = 1..K has its own mini-batch, samples, duals (eta_k, lam_k),
+multipliers (alpha_mu,k, alpha_sigma,k) and networks; expectations are batch
+means within a member and the optimised losses are sums over members, so
+member k's gradient is its own term's, and its run does not depend on which
+or how many other seeds share its batch (tested bit for bit).
+
 The cost-limit conversion. SPEC 4.6's limit is a per-step average cost d
 (``task.cost_limit`` = 0.30); the E-step constrains the discounted cost value
 Q_c, so d becomes
@@ -77,35 +83,44 @@ q_c_limit directly. With H = 1 (a one-step task) the episode form is d itself.
 The policy [as the original's CholeskyGaussianActor]: a Gaussian with a
 state-dependent mean mu(s) = tanh(.) and a full covariance Sigma(s) = L L^T,
 L(s) lower triangular with diagonal softplus(.) + ``min_std``. Action bounds
-by **clipping** [ours]: a sample a ~ pi is
-unbounded and is what the E-step and the M-step's likelihoods use; the env,
-the replay buffer and every critic see clip(a), so Q(s, a) means
-Q(s, clip(a)) exactly and no critic is ever asked about an action outside the
-box. The mean is kept inside the box by the tanh.
+by **clipping** [ours]: a sample a ~ pi is unbounded and is what the E-step
+and the M-step's likelihoods use; the env, the replay buffer and every critic
+see clip(a), so Q(s, a) means Q(s, clip(a)) exactly and no critic is ever
+asked about an action outside the box. The mean is kept inside the box by the
+tanh.
 
 Departures from the original code (liuzuxin/cvpo-safe-rl), each [ours]:
-- (4.6g) is a weighted sum over the K samples (the MPO objective); the
-  original averages over them, which scales J by 1/K against the KL terms,
-  so its alpha step sizes and caps are, in our units, K times its numbers;
+- (4.6g) is a weighted sum over the S samples (the MPO objective); the
+  original averages over them, which scales J by 1/S against the KL terms,
+  so its alpha step sizes and caps are, in our units, S times its numbers;
 - the cost critic is a twin (the original: one network) and, like the
   reward critic, bootstraps through truncation but not termination (the
   original's cost critic bootstraps through both); the next-state values
-  are expectations over K' samples from pi_old (the original uses one
+  are expectations over S' samples from pi_old (the original uses one
   sample from pi_theta);
 - no gradient-norm clip on the actor (the original clips at 0.01, which
   Adam's per-parameter normalisation mostly undoes).
 
-The maths is in module-level pure functions (:func:`e_step_dual`,
-:func:`solve_e_step_dual`, :func:`e_step_weights`, :func:`decoupled_gaussian_kl`,
-:func:`m_step_terms`, :func:`m_step_loss`, ...) so that it can be tested on
-constructed inputs. The M-step evaluates J from the weights' statistics of
-the samples (:func:`expected_log_likelihood`), exactly, so that its
-iterations cost (B, A, A) work, not (B, K, A).
+Why the code is shaped so (K members, B states, S and S' samples, A action dims):
+- the dual (4.6e) is solved member by member by scipy (:func:`solve_e_step_dual`):
+  g is flat at its minimum, so SLSQP leaves eta determined only to about
+  sqrt(tol), and a vectorised solver would stop elsewhere;
+- the target critics' pass (:func:`target_q_values`), B (S + S') pairs per
+  member through four networks, is the largest part of an update: the first
+  layer's obs part is computed once per state and broadcast over its samples,
+  and each network runs as 2-D products on chunks that stay in cache;
+- the M-step's algebra is on A x A matrices per state, stored entry-major
+  (A, A, K, B) so that it is elementwise work over K * B states; J is
+  evaluated exactly from the weights' statistics of the samples, and what
+  depends only on pi_old is computed once per update (:class:`OldPolicyTerms`);
+- the Adams are :func:`~algos.common.ensemble.member_adam` (single-tensor,
+  elementwise), not the fused kernel, whose rounding made a member depend on K.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -118,377 +133,49 @@ from scipy.optimize import minimize
 from torch import nn
 from torch.nn import functional as F
 
-from algos.common.buffers import DEFAULT_CAPACITY, ReplayBuffer
+from algos.common.buffers import DEFAULT_CAPACITY, Batch, ReplayBuffer
+from algos.common.ensemble import (
+    BatchedLinear,
+    BatchedMLP,
+    BatchedQEnsemble,
+    _activation_function,
+    _activation_name,
+    _leaves_global_rng,
+    build_members,
+    member_adam,
+    polyak_update_,
+)
 from algos.common.networks import (
     ActionScale,
     Activation,
     TwinQ,
     gradient_steps_due,
     mlp,
-    optimizer_step,
-    soft_update,
     target_copy,
 )
-from algos.common.seeding import (
-    derive_seed,
-    load_streams_state,
-    streams_state,
-    torch_generator,
-    torch_seeded,
+from algos.common.sac_family import (
+    TWIN_AGGREGATIONS,
+    MemberBatch,
+    MemberStreams,
+    aggregate_twin,
+    bellman_target,
+    lockstep_steps,
+    member_streams,
+    twin_critic_loss,
 )
-from algos.sac import bellman_target, critic_loss
 from suite.errors import SuiteError
 from suite.types import EpisodeRecord, TaskSpec, Transition
 
+__all__ = ["CVPO", "CVPOConfig", "CVPOLearner", "CholeskyGaussianActor"]
+
 _LOG_2PI = math.log(2.0 * math.pi)
 
-COST_AGGREGATIONS = ("min", "mean", "max")
+COST_AGGREGATIONS = TWIN_AGGREGATIONS
 COST_VALUE_HORIZONS = ("episode", "infinite")
 DUAL_METHODS = ("SLSQP", "L-BFGS-B")
 
 # ---------------------------------------------------------------------------
-# Maths (pure functions; B = states, K = action samples per state, A = action dim)
-# ---------------------------------------------------------------------------
-
-
-def cost_value_limit(cost_limit: float, gamma: float, horizon: int | None) -> float:
-    """The E-step's limit on Q_c for a per-step cost limit ``cost_limit``.
-
-    ``horizon`` H: d (1 - gamma^H) / (1 - gamma), the discounted cost of H
-    steps at cost rate d; ``None``: d / (1 - gamma), the infinite-horizon value.
-    """
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"gamma must be in [0, 1), got {gamma}")
-    if horizon is None:
-        return cost_limit / (1.0 - gamma)
-    if horizon < 1:
-        raise ValueError(f"the cost horizon must be at least 1 step, got {horizon}")
-    return cost_limit * (1.0 - gamma**horizon) / (1.0 - gamma)
-
-
-def aggregate_twin(q1: torch.Tensor, q2: torch.Tensor, aggregation: str) -> torch.Tensor:
-    """min, mean or max of a twin pair, elementwise (any shape)."""
-    if aggregation == "min":
-        return torch.minimum(q1, q2)
-    if aggregation == "mean":
-        return 0.5 * (q1 + q2)
-    if aggregation == "max":
-        return torch.maximum(q1, q2)
-    raise ValueError(f"unknown aggregation {aggregation!r}; choose one of {COST_AGGREGATIONS}")
-
-
-def expected_next_value(next_q: torch.Tensor) -> torch.Tensor:
-    """(4.6a) V(s') as the mean over the K' sampled next actions: (B, K') -> (B,)."""
-    return next_q.mean(dim=-1)
-
-
-def critic_targets(
-    reward: torch.Tensor,
-    cost: torch.Tensor,
-    done: torch.Tensor,
-    next_q_reward: torch.Tensor,
-    next_q_cost: torch.Tensor,
-    *,
-    gamma: float,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(4.6b) y_r and y_c, each (B,), from the per-sample next-state values (B, K').
-
-    ``done`` must be the terminated flag only: a truncated step bootstraps.
-    """
-    target_reward = bellman_target(reward, done, expected_next_value(next_q_reward), gamma=gamma)
-    target_cost = bellman_target(cost, done, expected_next_value(next_q_cost), gamma=gamma)
-    return target_reward, target_cost
-
-
-def e_step_dual(
-    eta_lam: Sequence[float],
-    q_reward: np.ndarray,
-    q_cost: np.ndarray,
-    epsilon: float,
-    q_cost_limit: float,
-) -> tuple[float, np.ndarray]:
-    """(4.6e) g(eta, lam) and its gradient (d/d eta, d/d lam); ``q_reward``, ``q_cost`` (B, K).
-
-    g = eta epsilon + lam q_cost_limit + eta mean_s log mean_k exp((Q_r - lam Q_c) / eta),
-    written with a log-sum-exp so that a small eta does not overflow. Convex in
-    (eta, lam) on eta > 0 (a perspective of log-sum-exp plus linear terms).
-    """
-    eta, lam = float(eta_lam[0]), float(eta_lam[1])
-    samples = q_reward.shape[1]
-    scaled = (q_reward - lam * q_cost) / eta  # (B, K)
-    shift = scaled.max(axis=1, keepdims=True)  # (B, 1), for a stable log-sum-exp
-    exponentials = np.exp(scaled - shift)  # (B, K), in (0, 1]
-    totals = exponentials.sum(axis=1)  # (B,), >= 1
-    log_mean_exp = shift[:, 0] + np.log(totals) - math.log(samples)  # (B,)
-    weights = exponentials / totals[:, None]  # (B, K), rows sum to 1
-    value = eta * epsilon + lam * q_cost_limit + eta * float(log_mean_exp.mean())
-    # KL(q_s || uniform) = E_q[scaled] - log mean exp(scaled), per state
-    kl = (weights * scaled).sum(axis=1) - log_mean_exp  # (B,)
-    gradient_eta = epsilon - float(kl.mean())
-    gradient_lam = q_cost_limit - float((weights * q_cost).sum(axis=1).mean())
-    return value, np.array([gradient_eta, gradient_lam])
-
-
-class DualSolution(NamedTuple):
-    eta: float
-    lam: float
-    value: float  # g(eta, lam)
-    iterations: int
-    success: bool  # the solver's own verdict (a capped iteration count is not success)
-
-
-def solve_e_step_dual(
-    q_reward: np.ndarray,
-    q_cost: np.ndarray,
-    *,
-    epsilon: float,
-    q_cost_limit: float,
-    lam_max: float,
-    initial_eta: float,
-    initial_lam: float,
-    eta_bounds: tuple[float, float] = (1e-6, 1e5),
-    method: str = "SLSQP",
-    max_iterations: int = 50,
-    tolerance: float = 1e-8,
-) -> DualSolution:
-    """(4.6e) minimise g over eta in ``eta_bounds``, lam in [0, ``lam_max``], from a warm start.
-
-    ``q_reward`` and ``q_cost`` are (B, K) float arrays (converted to float64).
-    A solver that returns a non-finite point falls back to the start.
-    """
-    if method not in DUAL_METHODS:
-        raise ValueError(f"unknown dual method {method!r}; choose one of {DUAL_METHODS}")
-    q_reward = np.asarray(q_reward, dtype=np.float64)
-    q_cost = np.asarray(q_cost, dtype=np.float64)
-    if q_reward.shape != q_cost.shape or q_reward.ndim != 2:
-        raise ValueError(f"need (B, K) Q values of one shape, got {q_reward.shape}, {q_cost.shape}")
-    bounds = [eta_bounds, (0.0, float(lam_max))]
-    start = np.array(
-        [np.clip(initial_eta, *eta_bounds), np.clip(initial_lam, 0.0, lam_max)], dtype=np.float64
-    )
-    result = minimize(
-        e_step_dual,
-        start,
-        args=(q_reward, q_cost, epsilon, q_cost_limit),
-        jac=True,
-        method=method,
-        bounds=bounds,
-        tol=tolerance,
-        options={"maxiter": int(max_iterations)},
-    )
-    solution = np.asarray(result.x, dtype=np.float64)
-    if not np.all(np.isfinite(solution)):
-        solution = start
-    # The solvers can step a hair outside their bounds; the dual needs eta > 0.
-    eta = float(np.clip(solution[0], *eta_bounds))
-    lam = float(np.clip(solution[1], 0.0, lam_max))
-    value, _ = e_step_dual((eta, lam), q_reward, q_cost, epsilon, q_cost_limit)
-    return DualSolution(eta, lam, value, int(getattr(result, "nit", 0)), bool(result.success))
-
-
-def e_step_weights(
-    q_reward: torch.Tensor, q_cost: torch.Tensor, eta: float, lam: float
-) -> torch.Tensor:
-    """(4.6f) q_sk proportional to exp((Q_r - lam Q_c) / eta), normalised over k: (B, K) -> (B, K)."""
-    return torch.softmax((q_reward - lam * q_cost) / eta, dim=-1)
-
-
-def weights_kl_to_uniform(weights: torch.Tensor) -> torch.Tensor:
-    """KL(q_s || uniform over the K samples) = sum_k q_sk log(K q_sk), per state: (B, K) -> (B,).
-
-    The sample estimate of KL(q || pi_old) that the E-step bounds by epsilon.
-    """
-    samples = weights.shape[-1]
-    return (torch.xlogy(weights, weights).sum(dim=-1) + math.log(samples)).clamp_min(0.0)
-
-
-def weights_entropy(weights: torch.Tensor) -> torch.Tensor:
-    """-sum_k q_sk log q_sk per state (log K for uniform weights): (B, K) -> (B,)."""
-    return -torch.xlogy(weights, weights).sum(dim=-1)
-
-
-def weighted_action_statistics(
-    weights: torch.Tensor, actions: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The q-weighted mean and covariance of the K samples per state.
-
-    ``weights`` (B, K) rows summing to 1, ``actions`` (B, K, A) ->
-    a_bar = sum_k q_k a_k (B, A) and C = sum_k q_k (a_k - a_bar)(a_k - a_bar)^T (B, A, A).
-    """
-    weighted_mean = (weights.unsqueeze(-1) * actions).sum(dim=1)  # (B, A)
-    centred = actions - weighted_mean.unsqueeze(1)  # (B, K, A)
-    weighted_covariance = torch.einsum("bk,bki,bkj->bij", weights, centred, centred)
-    return weighted_mean, weighted_covariance
-
-
-def expected_log_likelihood(
-    weighted_mean: torch.Tensor,
-    weighted_covariance: torch.Tensor,
-    mean: torch.Tensor,
-    scale_tril: torch.Tensor,
-) -> torch.Tensor:
-    """sum_k q_k log N(a_k; mean, L L^T) per state, from the q-weighted statistics: (B,).
-
-    Exactly, with a_bar, C from :func:`weighted_action_statistics`, Sigma = L L^T:
-
-        sum_k q_k log N(a_k; mu, Sigma) = -(tr(Sigma^-1 C) + (a_bar - mu)^T Sigma^-1 (a_bar - mu)) / 2
-                                          - log det L - A log(2 pi) / 2
-
-    so the M-step's iterations work on (B, A, A) tensors, not on the (B, K, A)
-    samples. tr(Sigma^-1 C) = |L^-1 C L^-T| summed as sum_ij (L^-1 C)_ij (L^-1)_ij.
-    """
-    action_dim = mean.shape[-1]
-    identity = torch.eye(action_dim, dtype=mean.dtype, device=mean.device).expand_as(scale_tril)
-    inverse = torch.linalg.solve_triangular(scale_tril, identity, upper=False)  # (B, A, A) L^-1
-    standardised = (inverse @ (weighted_mean - mean).unsqueeze(-1)).squeeze(-1)  # (B, A)
-    trace = ((inverse @ weighted_covariance) * inverse).sum(dim=(-2, -1))  # (B,)
-    log_det = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(dim=-1)  # (B,) log det L
-    return -0.5 * (trace + standardised.pow(2).sum(dim=-1)) - log_det - 0.5 * action_dim * _LOG_2PI
-
-
-def decoupled_gaussian_kl(
-    mean_old: torch.Tensor,
-    scale_tril_old: torch.Tensor,
-    mean: torch.Tensor,
-    scale_tril: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(4.6h) MPO's decoupled KLs per state, each (B,): means (B, A), Cholesky factors (B, A, A).
-
-    KL_mu    = KL(N(mu_old, S_old) || N(mu, S_old)) = |L_old^-1 (mu - mu_old)|^2 / 2
-    KL_Sigma = KL(N(mu_old, S_old) || N(mu_old, S))
-             = (|L^-1 L_old|_F^2 - A + 2 sum log diag L - 2 sum log diag L_old) / 2
-    Their sum is not the full KL; each vanishes when its part is unchanged.
-    """
-    action_dim = mean.shape[-1]
-    difference = (mean - mean_old).unsqueeze(-1)  # (B, A, 1)
-    standardised = torch.linalg.solve_triangular(scale_tril_old, difference, upper=False)
-    kl_mean = 0.5 * standardised.pow(2).sum(dim=(-2, -1))  # (B,)
-    ratio = torch.linalg.solve_triangular(scale_tril, scale_tril_old, upper=False)  # (B, A, A)
-    log_det = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(dim=-1)  # (B,) log det L
-    log_det_old = torch.diagonal(scale_tril_old, dim1=-2, dim2=-1).log().sum(dim=-1)
-    kl_cov = 0.5 * (ratio.pow(2).sum(dim=(-2, -1)) - action_dim + 2.0 * (log_det - log_det_old))
-    return kl_mean, kl_cov
-
-
-class MStepTerms(NamedTuple):
-    """The parts of (4.6i), each a scalar tensor with gradients into the new policy."""
-
-    weighted_log_likelihood: torch.Tensor  # J of (4.6g)
-    kl_mean: torch.Tensor  # KL_mu of (4.6h), batch mean
-    kl_cov: torch.Tensor  # KL_Sigma of (4.6h), batch mean
-
-
-def m_step_terms(
-    weighted_mean: torch.Tensor,
-    weighted_covariance: torch.Tensor,
-    mean_old: torch.Tensor,
-    scale_tril_old: torch.Tensor,
-    mean: torch.Tensor,
-    scale_tril: torch.Tensor,
-) -> MStepTerms:
-    """(4.6g-h) J, KL_mu and KL_Sigma for the new policy (mean (B, A), L (B, A, A), with gradients).
-
-    ``weighted_mean`` (B, A) and ``weighted_covariance`` (B, A, A) are the
-    E-step weights' statistics of the samples (:func:`weighted_action_statistics`);
-    the old policy (B, A), (B, A, A) is detached. The mean part of J holds the
-    covariance at the old one and the covariance part holds the mean at the
-    old one (MPO's decoupling), so each trust region acts on its own part.
-    """
-    weighted = (
-        expected_log_likelihood(weighted_mean, weighted_covariance, mean, scale_tril_old)
-        + expected_log_likelihood(weighted_mean, weighted_covariance, mean_old, scale_tril)
-    ).mean()
-    kl_mean, kl_cov = decoupled_gaussian_kl(mean_old, scale_tril_old, mean, scale_tril)
-    return MStepTerms(weighted, kl_mean.mean(), kl_cov.mean())
-
-
-def m_step_loss(
-    terms: MStepTerms,
-    *,
-    alpha_mu: float,
-    alpha_sigma: float,
-    kl_mean_bound: float,
-    kl_cov_bound: float,
-) -> torch.Tensor:
-    """(4.6i) the loss -(J + alpha_mu (eps_mu - KL_mu) + alpha_sigma (eps_Sigma - KL_Sigma)), a scalar."""
-    return -(
-        terms.weighted_log_likelihood
-        + alpha_mu * (kl_mean_bound - terms.kl_mean)
-        + alpha_sigma * (kl_cov_bound - terms.kl_cov)
-    )
-
-
-def kl_multiplier_update(
-    alpha: float, kl: float, bound: float, *, lr: float, upper: float
-) -> float:
-    """(4.6j) alpha <- clip(alpha + lr (KL - bound), 0, upper): up while the KL exceeds its bound."""
-    return min(max(alpha + lr * (kl - bound), 0.0), upper)
-
-
-# ---------------------------------------------------------------------------
-# The policy
-# ---------------------------------------------------------------------------
-
-
-class CholeskyGaussianActor(nn.Module):
-    """pi(a|s) = N(mu(s), L(s) L(s)^T) with mu = tanh(.) in the unit box and L lower triangular.
-
-    A shared MLP trunk feeds a mean head (A outputs) and a Cholesky head
-    (A (A + 1) / 2 outputs filling the lower triangle); the diagonal of L is
-    softplus(.) + ``min_std`` > 0, the entries below it are free.
-    """
-
-    def __init__(
-        self,
-        obs_dim: int,
-        act_dim: int,
-        hidden: Sequence[int] = (128, 128),
-        activation: Activation = "relu",
-        min_std: float = 1e-4,
-    ) -> None:
-        super().__init__()
-        hidden = tuple(hidden)
-        if hidden:
-            self.trunk: nn.Module = mlp(
-                obs_dim, hidden[:-1], hidden[-1], activation, output_activation=activation
-            )
-            features = hidden[-1]
-        else:
-            self.trunk = nn.Identity()
-            features = obs_dim
-        self.act_dim = int(act_dim)
-        self.min_std = float(min_std)
-        self.mean_head = nn.Linear(features, self.act_dim)
-        self.cholesky_head = nn.Linear(features, self.act_dim * (self.act_dim + 1) // 2)
-        rows, columns = torch.tril_indices(self.act_dim, self.act_dim)
-        self.register_buffer("_rows", rows, persistent=False)
-        self.register_buffer("_columns", columns, persistent=False)
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The mean (B, A) and the Cholesky factor L (B, A, A) of pi(.|s)."""
-        features = self.trunk(obs)  # (B, hidden[-1])
-        mean = torch.tanh(self.mean_head(features))  # (B, A)
-        entries = self.cholesky_head(features)  # (B, A (A + 1) / 2)
-        lower = entries.new_zeros(entries.shape[0], self.act_dim, self.act_dim)
-        lower[:, self._rows, self._columns] = entries  # fill the lower triangle
-        diagonal = F.softplus(torch.diagonal(lower, dim1=-2, dim2=-1)) + self.min_std  # (B, A)
-        scale_tril = torch.tril(lower, diagonal=-1) + torch.diag_embed(diagonal)  # (B, A, A)
-        return mean, scale_tril
-
-
-def sample_actions(
-    mean: torch.Tensor, scale_tril: torch.Tensor, samples: int, *, generator: torch.Generator
-) -> torch.Tensor:
-    """``samples`` draws a = mean + L noise per state (unclipped): (B, A), (B, A, A) -> (B, S, A)."""
-    batch, action_dim = mean.shape
-    noise = torch.randn(
-        (batch, samples, action_dim), generator=generator, dtype=mean.dtype, device=mean.device
-    )
-    return mean.unsqueeze(1) + noise @ scale_tril.transpose(-2, -1)  # (B, S, A)
-
-
-# ---------------------------------------------------------------------------
-# The algorithm
+# Config
 # ---------------------------------------------------------------------------
 
 
@@ -514,9 +201,9 @@ class CVPOConfig:
     # the statistic of the twin cost critic: "max" (pessimistic, the counterpart of
     # the reward critics' min) [ours], "mean" or "min"
     cost_aggregation: str = "max"
-    next_action_samples: int = 8  # K' actions from pi_old per next state for V(s') (4.6a) [ours]
+    next_action_samples: int = 8  # S' actions from pi_old per next state for V(s') (4.6a) [ours]
     # -- E-step
-    # K actions from pi_old per state [ours, as the original's config file]
+    # S actions from pi_old per state [ours, as the original's config file]
     action_samples: int = 32
     # KL bound of the non-parametric q (4.6d) [ours, as the original's dual_constraint]
     epsilon: float = 0.1
@@ -539,8 +226,8 @@ class CVPOConfig:
     kl_mean: float = 0.01  # bound eps_mu of KL_mu [ours, as the original]
     kl_cov: float = 1e-4  # bound eps_Sigma of KL_Sigma [ours, as the original]
     # (4.6j) step sizes and caps [ours]. The original's steps (1, 100) and caps
-    # (0.1, 10) act on a J that is a mean over the K samples, so in our units they are
-    # K times larger (32, 3200; caps 3.2, 320). On a fixed batch, steps of that size
+    # (0.1, 10) act on a J that is a mean over the S samples, so in our units they are
+    # S times larger (32, 3200; caps 3.2, 320). On a fixed batch, steps of that size
     # make KL_mu swing between 0.4x and 1.7x its bound; these (about a third) settle
     # on it within ~40 M-step iterations. The caps are raised so that the trust
     # regions can always bind.
@@ -614,6 +301,21 @@ class CVPOConfig:
             raise ValueError("hidden widths must be positive")
 
 
+def cost_value_limit(cost_limit: float, gamma: float, horizon: int | None) -> float:
+    """The E-step's limit on Q_c for a per-step cost limit ``cost_limit``.
+
+    ``horizon`` H: d (1 - gamma^H) / (1 - gamma), the discounted cost of H
+    steps at cost rate d; ``None``: d / (1 - gamma), the infinite-horizon value.
+    """
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+    if horizon is None:
+        return cost_limit / (1.0 - gamma)
+    if horizon < 1:
+        raise ValueError(f"the cost horizon must be at least 1 step, got {horizon}")
+    return cost_limit * (1.0 - gamma**horizon) / (1.0 - gamma)
+
+
 def q_cost_limit_for(config: CVPOConfig, task: TaskSpec) -> float:
     """The E-step's Q_c limit for ``task`` (see the module docstring's conversion)."""
     if config.cost_value_limit is not None:
@@ -622,315 +324,796 @@ def q_cost_limit_for(config: CVPOConfig, task: TaskSpec) -> float:
     return cost_value_limit(task.cost_limit, config.gamma, horizon)
 
 
-class CVPO:
-    """Constrained Variational Policy Optimization (SPEC 4.6), driven by :func:`suite.rollout.train`."""
+# ---------------------------------------------------------------------------
+# Policy evaluation (4.6a-b): ... is any leading shape ((K,) for K members, or none)
+# ---------------------------------------------------------------------------
 
-    Config = CVPOConfig
+
+def expected_next_value(next_q: torch.Tensor) -> torch.Tensor:
+    """(4.6a) V(s') as the mean over the S' sampled next actions: (..., B, S') -> (..., B)."""
+    return next_q.mean(dim=-1)
+
+
+def critic_targets(
+    reward: torch.Tensor,
+    cost: torch.Tensor,
+    done: torch.Tensor,
+    next_q_reward: torch.Tensor,
+    next_q_cost: torch.Tensor,
+    *,
+    gamma: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(4.6b) y_r and y_c, each (..., B), from the per-sample next-state values (..., B, S').
+
+    ``done`` must be the terminated flag only: a truncated step bootstraps.
+    """
+    target_reward = bellman_target(reward, done, expected_next_value(next_q_reward), gamma=gamma)
+    target_cost = bellman_target(cost, done, expected_next_value(next_q_cost), gamma=gamma)
+    return target_reward, target_cost
+
+
+# ---------------------------------------------------------------------------
+# The E-step (4.6d-f)
+# ---------------------------------------------------------------------------
+
+
+def e_step_dual(
+    eta_lam: Sequence[float],
+    q_reward: np.ndarray,
+    q_cost: np.ndarray,
+    epsilon: float,
+    q_cost_limit: float,
+) -> tuple[float, np.ndarray]:
+    """(4.6e) g(eta, lam) and its gradient (d/d eta, d/d lam); ``q_reward``, ``q_cost`` (B, S).
+
+    g = eta epsilon + lam q_cost_limit + eta mean_s log mean_j exp((Q_r - lam Q_c) / eta),
+    written with a log-sum-exp so that a small eta does not overflow. Convex in
+    (eta, lam) on eta > 0 (a perspective of log-sum-exp plus linear terms).
+    """
+    eta, lam = float(eta_lam[0]), float(eta_lam[1])
+    samples = q_reward.shape[1]
+    scaled = (q_reward - lam * q_cost) / eta  # (B, S)
+    shift = scaled.max(axis=1, keepdims=True)  # (B, 1), for a stable log-sum-exp
+    exponentials = np.exp(scaled - shift)  # (B, S), in (0, 1]
+    totals = exponentials.sum(axis=1)  # (B,), >= 1
+    log_mean_exp = shift[:, 0] + np.log(totals) - math.log(samples)  # (B,)
+    weights = exponentials / totals[:, None]  # (B, S), rows sum to 1
+    value = eta * epsilon + lam * q_cost_limit + eta * float(log_mean_exp.mean())
+    # KL(q_s || uniform) = E_q[scaled] - log mean exp(scaled), per state
+    kl = (weights * scaled).sum(axis=1) - log_mean_exp  # (B,)
+    gradient_eta = epsilon - float(kl.mean())
+    gradient_lam = q_cost_limit - float((weights * q_cost).sum(axis=1).mean())
+    return value, np.array([gradient_eta, gradient_lam])
+
+
+class DualSolution(NamedTuple):
+    eta: float
+    lam: float
+    value: float  # g(eta, lam)
+    iterations: int
+    success: bool  # the solver's own verdict (a capped iteration count is not success)
+
+
+def solve_e_step_dual(
+    q_reward: np.ndarray,
+    q_cost: np.ndarray,
+    *,
+    epsilon: float,
+    q_cost_limit: float,
+    lam_max: float,
+    initial_eta: float,
+    initial_lam: float,
+    eta_bounds: tuple[float, float] = (1e-6, 1e5),
+    method: str = "SLSQP",
+    max_iterations: int = 50,
+    tolerance: float = 1e-8,
+) -> DualSolution:
+    """(4.6e) minimise g over eta in ``eta_bounds``, lam in [0, ``lam_max``], from a warm start.
+
+    One member's dual: ``q_reward`` and ``q_cost`` are (B, S) float arrays
+    (converted to float64). A solver that returns a non-finite point falls back
+    to the start.
+    """
+    if method not in DUAL_METHODS:
+        raise ValueError(f"unknown dual method {method!r}; choose one of {DUAL_METHODS}")
+    q_reward = np.asarray(q_reward, dtype=np.float64)
+    q_cost = np.asarray(q_cost, dtype=np.float64)
+    if q_reward.shape != q_cost.shape or q_reward.ndim != 2:
+        raise ValueError(f"need (B, S) Q values of one shape, got {q_reward.shape}, {q_cost.shape}")
+    bounds = [eta_bounds, (0.0, float(lam_max))]
+    start = np.array(
+        [np.clip(initial_eta, *eta_bounds), np.clip(initial_lam, 0.0, lam_max)], dtype=np.float64
+    )
+    result = minimize(
+        e_step_dual,
+        start,
+        args=(q_reward, q_cost, epsilon, q_cost_limit),
+        jac=True,
+        method=method,
+        bounds=bounds,
+        tol=tolerance,
+        options={"maxiter": int(max_iterations)},
+    )
+    solution = np.asarray(result.x, dtype=np.float64)
+    if not np.all(np.isfinite(solution)):
+        solution = start
+    # The solvers can step a hair outside their bounds; the dual needs eta > 0.
+    eta = float(np.clip(solution[0], *eta_bounds))
+    lam = float(np.clip(solution[1], 0.0, lam_max))
+    value, _ = e_step_dual((eta, lam), q_reward, q_cost, epsilon, q_cost_limit)
+    return DualSolution(eta, lam, value, int(getattr(result, "nit", 0)), bool(result.success))
+
+
+def e_step_weights(
+    q_reward: torch.Tensor,
+    q_cost: torch.Tensor,
+    eta: float | torch.Tensor,
+    lam: float | torch.Tensor,
+) -> torch.Tensor:
+    """(4.6f) q_sj proportional to exp((Q_r - lam Q_c) / eta), normalised over j:
+    (..., B, S) -> (..., B, S); ``eta``, ``lam`` floats or broadcastable ((K, 1, 1))."""
+    return torch.softmax((q_reward - lam * q_cost) / eta, dim=-1)
+
+
+def weights_kl_to_uniform(weights: torch.Tensor) -> torch.Tensor:
+    """KL(q_s || uniform over the S samples) = sum_j q_sj log(S q_sj), per state: (..., S) -> (...).
+
+    The sample estimate of KL(q || pi_old) that the E-step bounds by epsilon.
+    """
+    samples = weights.shape[-1]
+    return (torch.xlogy(weights, weights).sum(dim=-1) + math.log(samples)).clamp_min(0.0)
+
+
+def weights_entropy(weights: torch.Tensor) -> torch.Tensor:
+    """-sum_j q_sj log q_sj per state (log S for uniform weights): (..., S) -> (...)."""
+    return -torch.xlogy(weights, weights).sum(dim=-1)
+
+
+# ---------------------------------------------------------------------------
+# Small matrices stored entry-major
+# ---------------------------------------------------------------------------
+#
+# The M-step's per-state algebra is on A x A matrices (A = 2 on nav2d) for
+# K * B states. Stored as (K, B, A, A), each torch op on them is a batched
+# product of tiny matrices or an elementwise op over an inner axis of 2, far
+# slower than their arithmetic. Stored *entry-major*, (A, A, ...) for a matrix
+# and (A, ...) for a vector, entry (i, j) of every state is one contiguous
+# block, and a product of small matrices is a broadcast multiply and a sum over
+# the (short) leading axis. The state axes "..." are any, (K, B) in the learner.
+
+
+def entry_major_matrices(matrices: torch.Tensor) -> torch.Tensor:
+    """(..., A, A) -> (A, A, ...), contiguous."""
+    return matrices.movedim((-2, -1), (0, 1)).contiguous()
+
+
+def entry_major_vectors(vectors: torch.Tensor) -> torch.Tensor:
+    """(..., A) -> (A, ...), contiguous."""
+    return vectors.movedim(-1, 0).contiguous()
+
+
+def _matmul(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """X Y for entry-major X (A, A, ...) and Y (A, A, ...) or a stack of them (T, A, A, ...)."""
+    dims = x.dim()  # [i, j] + the state axes
+    return (x.unsqueeze(-dims + 1) * y.unsqueeze(-dims - 1)).sum(dim=-dims)
+
+
+def _matvec(x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """X v for an entry-major (A, A, ...) matrix and (A, ...) vector."""
+    return (x * v.unsqueeze(0)).sum(dim=1)
+
+
+def _trace_form(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """tr(X M X^T) = sum_ij (X M)_ij X_ij for entry-major X (A, A, ...) and M (A, A, ...)
+    or a stack of them (T, A, A, ...) -> (...) or (T, ...)."""
+    dims = x.dim()
+    return (_matmul(x, m) * x).sum(dim=(-dims, -dims + 1))
+
+
+def tril_inverse(scale_tril: torch.Tensor) -> torch.Tensor:
+    """L^-1 of an entry-major lower-triangular L (A, A, ...) with a nonzero diagonal.
+
+    Forward substitution: row i of X = L^-1 is (e_i - sum_{j<i} L_ij X_j) / L_ii,
+    A vectorised steps (differentiable), instead of a LAPACK triangular solve
+    per state.
+    """
+    act_dim = scale_tril.shape[0]
+    identity = torch.eye(act_dim, dtype=scale_tril.dtype, device=scale_tril.device)
+    extra = (1,) * (scale_tril.dim() - 2)
+    rows: list[torch.Tensor] = []
+    for i in range(act_dim):
+        row = identity[i].view(act_dim, *extra)  # e_i, broadcast over the states
+        for j in range(i):
+            row = row - scale_tril[i, j] * rows[j]
+        rows.append(row / scale_tril[i, i])
+    return torch.stack(rows)
+
+
+@dataclass(frozen=True)
+class GaussianEntries:
+    """A Gaussian per state, entry-major: mean (A, K, B), L (A, A, K, B), log det L (K, B)."""
+
+    mean: torch.Tensor
+    scale_tril: torch.Tensor
+    log_det: torch.Tensor
+
+    @classmethod
+    def of(cls, mean: torch.Tensor, scale_tril: torch.Tensor) -> GaussianEntries:
+        """From a mean (..., A) and a Cholesky factor (..., A, A) stored as usual."""
+        log_det = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log().sum(dim=-1)
+        return cls(entry_major_vectors(mean), entry_major_matrices(scale_tril), log_det)
+
+    def narrow(self, start: int, length: int) -> GaussianEntries:
+        """States ``start .. start + length - 1`` of every member (views)."""
+        return GaussianEntries(
+            self.mean.narrow(-1, start, length),
+            self.scale_tril.narrow(-1, start, length),
+            self.log_det.narrow(-1, start, length),
+        )
+
+
+def sample_entries(gaussian: GaussianEntries, noise: torch.Tensor) -> list[torch.Tensor]:
+    """a = mean + L noise per sample, entry-major (unclipped).
+
+    ``noise`` (K, B, S, A) -> the A action entries, each (K, B, S):
+    a_i = mean_i + sum_{j <= i} L_ij noise_j.
+    """
+    noise = entry_major_vectors(noise)  # (A, K, B, S)
+    act_dim = noise.shape[0]
+    entries = []
+    for i in range(act_dim):
+        entry = torch.addcmul(
+            gaussian.mean[i].unsqueeze(-1), gaussian.scale_tril[i, 0].unsqueeze(-1), noise[0]
+        )
+        for j in range(1, i + 1):
+            entry.addcmul_(gaussian.scale_tril[i, j].unsqueeze(-1), noise[j])
+        entries.append(entry)
+    return entries
+
+
+def weighted_statistics_entries(
+    weights: torch.Tensor, actions: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The q-weighted mean and covariance of the S samples per state, entry-major.
+
+    ``weights`` (..., S) rows summing to 1, ``actions`` (A, ..., S) -> a_bar (A, ...)
+    and C = sum_j q_j (a_j - a_bar)(a_j - a_bar)^T (A, A, ...).
+    """
+    weighted_mean = (weights * actions).sum(dim=-1)  # (A, ...)
+    centred = actions - weighted_mean.unsqueeze(-1)  # (A, ..., S)
+    weighted_covariance = (weights * centred.unsqueeze(1) * centred.unsqueeze(0)).sum(dim=-1)
+    return weighted_mean, weighted_covariance
+
+
+# ---------------------------------------------------------------------------
+# The M-step (4.6g-j)
+# ---------------------------------------------------------------------------
+
+
+class MStepTerms(NamedTuple):
+    """The parts of (4.6i) per member, each (...) (batch means), with gradients into the new policy."""
+
+    weighted_log_likelihood: torch.Tensor  # J of (4.6g)
+    kl_mean: torch.Tensor  # KL_mu of (4.6h)
+    kl_cov: torch.Tensor  # KL_Sigma of (4.6h)
+
+
+@dataclass(frozen=True)
+class OldPolicyTerms:
+    """The parts of (4.6g-h) that depend only on pi_old and the weighted samples, entry-major.
+
+    With a_bar, C the weights' statistics (:func:`weighted_statistics_entries`),
+    d = a_bar - mu_old, X = L^-1 and X_old = L_old^-1, per state:
+
+        sum_j q_j log N(a_j; mu, Sigma_old) = -(tr(X_old C X_old^T) + |X_old a_bar - X_old mu|^2) / 2
+                                              - log det L_old - A log(2 pi) / 2
+        sum_j q_j log N(a_j; mu_old, Sigma) = -tr(X (C + d d^T) X^T) / 2 - log det L - A log(2 pi) / 2
+        KL_mu    = |X_old mu - X_old mu_old|^2 / 2
+        KL_Sigma = (tr(X Sigma_old X^T) - A + 2 log det L - 2 log det L_old) / 2
+
+    exactly (C + d d^T = sum_j q_j (a_j - mu_old)(a_j - mu_old)^T and
+    |L^-1 L_old|_F^2 = tr(X Sigma_old X^T)), so the M-step's iterations cost
+    (A, A, K, B) work, not (K, B, S, A). What does not depend on the new policy
+    is computed here, once per update: X_old, X_old a_bar, X_old mu_old,
+    [C + d d^T, Sigma_old], and the batch means of the constant terms.
+    """
+
+    inverse_old: torch.Tensor  # (A, A, K, B) X_old
+    standardised_weighted_mean: torch.Tensor  # (A, K, B) X_old a_bar
+    standardised_mean_old: torch.Tensor  # (A, K, B) X_old mu_old
+    trace_matrices: torch.Tensor  # (2, A, A, K, B): C + d d^T, Sigma_old
+    # (K,) mean_s [-tr(X_old C X_old^T) / 2 - log det L_old] - A log(2 pi)
+    log_likelihood_constant: torch.Tensor
+    kl_cov_constant: torch.Tensor  # (K,) mean_s [-log det L_old] - A / 2
+
+    @classmethod
+    def of(
+        cls, weights: torch.Tensor, actions: torch.Tensor, old: GaussianEntries
+    ) -> OldPolicyTerms:
+        """From the E-step's weights (K, B, S), its actions entry-major (A, K, B, S)
+        (the samples of ``old``) and pi_old itself."""
+        act_dim = actions.shape[0]
+        weighted_mean, weighted_covariance = weighted_statistics_entries(weights, actions)
+        inverse_old = tril_inverse(old.scale_tril)
+        offset = weighted_mean - old.mean  # (A, K, B) d
+        trace_old = _trace_form(inverse_old, weighted_covariance)  # (K, B)
+        return cls(
+            inverse_old=inverse_old,
+            standardised_weighted_mean=_matvec(inverse_old, weighted_mean),
+            standardised_mean_old=_matvec(inverse_old, old.mean),
+            trace_matrices=torch.stack(
+                [
+                    weighted_covariance + offset.unsqueeze(1) * offset.unsqueeze(0),
+                    _matmul(old.scale_tril, old.scale_tril.transpose(0, 1)),
+                ]
+            ),
+            log_likelihood_constant=(-0.5 * trace_old - old.log_det).mean(dim=-1)
+            - act_dim * _LOG_2PI,
+            kl_cov_constant=-old.log_det.mean(dim=-1) - 0.5 * act_dim,
+        )
+
+
+def m_step_terms(old: OldPolicyTerms, new: GaussianEntries) -> MStepTerms:
+    """(4.6g-h) J, KL_mu and KL_Sigma per member, each (K,), for the new policy ``new``.
+
+    The mean part of J holds the covariance at the old one and the covariance
+    part holds the mean at the old one (MPO's decoupling), so each trust region
+    acts on its own part; see :class:`OldPolicyTerms` for the forms.
+    """
+    standardised_mean = _matvec(old.inverse_old, new.mean)  # (A, K, B) X_old mu
+    inverse = tril_inverse(new.scale_tril)  # (A, A, K, B) X = L^-1
+    traces = _trace_form(inverse, old.trace_matrices)  # (2, K, B)
+    mean_part = (old.standardised_weighted_mean - standardised_mean).pow(2).sum(dim=0)
+    log_likelihood = -0.5 * (mean_part + traces[0]) - new.log_det  # (K, B), less the constant
+    kl_mean = (standardised_mean - old.standardised_mean_old).pow(2).sum(dim=0)  # (K, B), x2
+    kl_cov = 0.5 * traces[1] + new.log_det  # (K, B), less the constant
+    return MStepTerms(
+        log_likelihood.mean(dim=-1) + old.log_likelihood_constant,
+        0.5 * kl_mean.mean(dim=-1),
+        kl_cov.mean(dim=-1) + old.kl_cov_constant,
+    )
+
+
+def m_step_loss(
+    terms: MStepTerms,
+    *,
+    alpha_mu: float | torch.Tensor,
+    alpha_sigma: float | torch.Tensor,
+    kl_mean_bound: float,
+    kl_cov_bound: float,
+) -> torch.Tensor:
+    """(4.6i) -(J + alpha_mu (eps_mu - KL_mu) + alpha_sigma (eps_Sigma - KL_Sigma)) per member, (...)."""
+    return -(
+        terms.weighted_log_likelihood
+        + alpha_mu * (kl_mean_bound - terms.kl_mean)
+        + alpha_sigma * (kl_cov_bound - terms.kl_cov)
+    )
+
+
+def kl_multiplier_update(
+    alpha: torch.Tensor, kl: torch.Tensor, bound: float, *, lr: float, upper: float
+) -> torch.Tensor:
+    """(4.6j) alpha <- clip(alpha + lr (KL - bound), 0, upper), up while the KL exceeds its
+    bound; per member, in float64: (K,), (K,) -> (K,)."""
+    return (alpha + lr * (kl.double() - bound)).clamp(0.0, upper)
+
+
+# ---------------------------------------------------------------------------
+# The policy
+# ---------------------------------------------------------------------------
+
+
+class CholeskyGaussianActor(nn.Module):
+    """One member's pi(a|s) = N(mu(s), L(s) L(s)^T), mu = tanh(.) in the unit box, L lower triangular.
+
+    A shared MLP trunk feeds a mean head (A outputs) and a Cholesky head
+    (A (A + 1) / 2 outputs filling the lower triangle); the diagonal of L is
+    softplus(.) + ``min_std`` > 0, the entries below it are free. Members are
+    built as this module (so a member's initial weights follow from its network
+    seed alone) and stacked into a :class:`BatchedCholeskyGaussianActor`; a
+    finished member's final policy is this module again.
+    """
 
     def __init__(
         self,
-        *,
-        observation_space: gym.Space,
-        action_space: gym.Space,
-        task: TaskSpec,
-        config: CVPOConfig,
-        rng: np.random.Generator,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (128, 128),
+        activation: Activation = "relu",
+        min_std: float = 1e-4,
     ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(f"CVPO needs a Box observation space, got {observation_space!r}")
-        self.config = config
-        self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
-        self.q_cost_limit = q_cost_limit_for(config, task)
-
-        # Every random stream fans out from ``rng`` (as in SAC): warm-up
-        # actions use it directly; networks, action noise, update noise and
-        # replay sampling get seeds drawn from it here, once.
-        self._rng = rng
-        network_seed = derive_seed(rng)
-        self._act_generator = torch_generator(derive_seed(rng))
-        self._update_generator = torch_generator(derive_seed(rng))
-        self._sample_rng = np.random.default_rng(derive_seed(rng))
-
-        with torch_seeded(network_seed):
-            self.actor = CholeskyGaussianActor(
-                self.obs_dim, self.act_dim, config.actor_hidden, config.activation, config.min_std
+        super().__init__()
+        hidden = tuple(hidden)
+        if hidden:
+            self.trunk: nn.Module = mlp(
+                obs_dim, hidden[:-1], hidden[-1], activation, output_activation=activation
             )
-            self.critic = TwinQ(self.obs_dim, self.act_dim, config.critic_hidden, config.activation)
-            self.cost_critic = TwinQ(
-                self.obs_dim, self.act_dim, config.critic_hidden, config.activation
-            )
-        self.actor_target = target_copy(self.actor)  # pi_old
-        self.critic_target = target_copy(self.critic)
-        self.cost_critic_target = target_copy(self.cost_critic)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
-        self.cost_critic_optimizer = torch.optim.Adam(
-            self.cost_critic.parameters(), lr=config.cost_critic_lr
+            features = hidden[-1]
+        else:
+            self.trunk = nn.Identity()
+            features = obs_dim
+        self.act_dim = int(act_dim)
+        self.min_std = float(min_std)
+        self.mean_head = nn.Linear(features, self.act_dim)
+        self.cholesky_head = nn.Linear(features, self.act_dim * (self.act_dim + 1) // 2)
+        rows, columns = torch.tril_indices(self.act_dim, self.act_dim)
+        self.register_buffer("_rows", rows, persistent=False)
+        self.register_buffer("_columns", columns, persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mean (B, A) and the Cholesky factor L (B, A, A) of pi(.|s)."""
+        features = self.trunk(obs)  # (B, hidden[-1])
+        mean = torch.tanh(self.mean_head(features))  # (B, A)
+        entries = self.cholesky_head(features)  # (B, A (A + 1) / 2)
+        lower = entries.new_zeros(entries.shape[0], self.act_dim, self.act_dim)
+        lower[:, self._rows, self._columns] = entries  # fill the lower triangle
+        diagonal = F.softplus(torch.diagonal(lower, dim1=-2, dim2=-1)) + self.min_std  # (B, A)
+        scale_tril = torch.tril(lower, diagonal=-1) + torch.diag_embed(diagonal)  # (B, A, A)
+        return mean, scale_tril
+
+
+class BatchedCholeskyGaussianActor(nn.Module):
+    """K :class:`CholeskyGaussianActor`: obs (K, B, obs_dim) -> mean (K, B, A), L (K, B, A, A).
+
+    A batched trunk (activation after its last layer too) feeds one fused head
+    of width A + A (A + 1) / 2: columns [:A] are the mean head, [A:] the
+    Cholesky head, filled into the lower triangle as one member's actor does.
+    """
+
+    def __init__(
+        self,
+        members: int,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (128, 128),
+        activation: str = "relu",
+        min_std: float = 1e-4,
+    ) -> None:
+        super().__init__()
+        hidden = tuple(int(width) for width in hidden)
+        self.members = int(members)
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.hidden = hidden
+        self.activation = activation
+        self.min_std = float(min_std)
+        self.trunk: BatchedMLP | None = (
+            BatchedMLP(members, obs_dim, hidden[:-1], hidden[-1], activation, activation)
+            if hidden
+            else None
         )
-        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity)
+        features = hidden[-1] if hidden else obs_dim
+        self.head = BatchedLinear(members, features, act_dim + act_dim * (act_dim + 1) // 2)
+        rows, columns = torch.tril_indices(self.act_dim, self.act_dim)
+        self.register_buffer("_rows", rows, persistent=False)
+        self.register_buffer("_columns", columns, persistent=False)
+        # where the diagonal entries sit among the Cholesky head's outputs
+        self.register_buffer(
+            "_diagonal_positions", (rows == columns).nonzero()[:, 0], persistent=False
+        )
 
-        # Dual variables: E-step (eta, lam), warm-started from update to
-        # update; M-step (alpha_mu, alpha_sigma), carried across updates.
-        self.eta = float(config.initial_eta)
-        self.lam = float(config.initial_lam)
-        self.alpha_mu = 0.0
-        self.alpha_sigma = 0.0
+    def heads(self, obs: torch.Tensor) -> torch.Tensor:
+        """The fused head's outputs (K, B, A + A (A + 1) / 2), before tanh and softplus."""
+        features = obs if self.trunk is None else self.trunk(obs)  # (K, B, features)
+        return torch.baddbmm(self.head.bias, features, self.head.weight)
 
-        self.env_steps = 0  # transitions observed
-        self.episodes_done = 0  # finished episodes observed
-        self.gradient_updates = 0  # updates taken
-        self._pending_updates = 0  # updates due at the next update()
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mean (K, B, A) and the Cholesky factor L (K, B, A, A) of each member's pi(.|s)."""
+        heads = self.heads(obs)
+        act_dim = self.act_dim
+        mean = torch.tanh(heads[..., :act_dim])  # (K, B, A)
+        entries = heads[..., act_dim:]  # (K, B, A (A + 1) / 2)
+        lower = entries.new_zeros(*entries.shape[:-1], act_dim, act_dim)
+        lower[..., self._rows, self._columns] = entries  # fill the lower triangle
+        diagonal = F.softplus(torch.diagonal(lower, dim1=-2, dim2=-1)) + self.min_std  # (K, B, A)
+        scale_tril = torch.tril(lower, diagonal=-1) + torch.diag_embed(diagonal)  # (K, B, A, A)
+        return mean, scale_tril
 
-    # -- the Algorithm protocol ------------------------------------------------
+    def entries(self, obs: torch.Tensor) -> GaussianEntries:
+        """What :meth:`forward` gives, entry-major (see :func:`entry_major_matrices`), with log det L."""
+        act_dim = self.act_dim
+        columns = self.heads(obs).movedim(-1, 0).contiguous()  # (A + A (A + 1) / 2, K, B)
+        mean = torch.tanh(columns[:act_dim])  # (A, K, B)
+        diagonal = (
+            F.softplus(columns[act_dim + self._diagonal_positions]) + self.min_std
+        )  # (A, K, B)
+        zero = columns.new_zeros(columns.shape[1:])
+        blocks = [zero] * (act_dim * act_dim)
+        for position, (row, column) in enumerate(zip(self._rows.tolist(), self._columns.tolist())):
+            blocks[row * act_dim + column] = (
+                diagonal[row] if row == column else columns[act_dim + position]
+            )
+        scale_tril = torch.stack(blocks).view(act_dim, act_dim, *columns.shape[1:])
+        return GaussianEntries(mean, scale_tril, diagonal.log().sum(dim=0))
+
+    @classmethod
+    @_leaves_global_rng
+    def from_actors(cls, actors: Sequence[CholeskyGaussianActor]) -> BatchedCholeskyGaussianActor:
+        """Stack actors of one layout (weights copied, member k = ``actors[k]``)."""
+        if not actors:
+            raise SuiteError("from_actors needs at least one actor")
+        first = actors[0]
+        linears = (
+            []
+            if isinstance(first.trunk, nn.Identity)
+            else [module for module in first.trunk if isinstance(module, nn.Linear)]
+        )
+        hidden = tuple(linear.out_features for linear in linears)
+        obs_dim = linears[0].in_features if linears else first.mean_head.in_features
+        activation = _activation_name(first.trunk) if linears else "relu"
+        if any(actor.min_std != first.min_std for actor in actors):
+            raise SuiteError("from_actors needs actors with one min_std")
+        ensemble = cls(len(actors), obs_dim, first.act_dim, hidden, activation, first.min_std)
+        with torch.no_grad():
+            if ensemble.trunk is not None:
+                trunk = BatchedMLP.from_sequentials(
+                    [actor.trunk for actor in actors], activation, activation
+                )
+                ensemble.trunk.load_state_dict(trunk.state_dict())
+            means = BatchedLinear.from_linears([actor.mean_head for actor in actors])
+            choleskys = BatchedLinear.from_linears([actor.cholesky_head for actor in actors])
+            ensemble.head.weight.copy_(torch.cat([means.weight, choleskys.weight], dim=-1))
+            ensemble.head.bias.copy_(torch.cat([means.bias, choleskys.bias], dim=-1))
+        return ensemble
+
+    @_leaves_global_rng
+    def member_actor(self, member: int) -> CholeskyGaussianActor:
+        """Member ``member`` as a :class:`CholeskyGaussianActor` (weights copied)."""
+        actor = CholeskyGaussianActor(
+            self.obs_dim, self.act_dim, self.hidden, self.activation, self.min_std
+        )
+        with torch.no_grad():
+            if self.trunk is not None:
+                actor.trunk.load_state_dict(self.trunk.member_sequential(member).state_dict())
+            weight = self.head.weight[member]  # (features, A + A (A + 1) / 2)
+            bias = self.head.bias[member, 0]
+            actor.mean_head.weight.copy_(weight[:, : self.act_dim].t())
+            actor.mean_head.bias.copy_(bias[: self.act_dim])
+            actor.cholesky_head.weight.copy_(weight[:, self.act_dim :].t())
+            actor.cholesky_head.bias.copy_(bias[self.act_dim :])
+        return actor
+
+
+def sample_actions(
+    mean: torch.Tensor, scale_tril: torch.Tensor, noise: torch.Tensor
+) -> torch.Tensor:
+    """a = mean + L noise, unclipped: ``mean`` (..., A), ``scale_tril`` (..., A, A),
+    ``noise`` (..., S, A) standard normal -> (..., S, A)."""
+    return mean.unsqueeze(-2) + noise @ scale_tril.transpose(-2, -1)
+
+
+class CholeskyActorPolicy:
+    """A finished member's final actor as an unbatched algorithm, for held-out evaluation.
+
+    Acts with the mean mu(s), scaled to the env's box; it does not learn.
+    """
+
+    def __init__(self, actor: CholeskyGaussianActor, action_scale: ActionScale) -> None:
+        self.actor = actor
+        self.action_scale = action_scale
 
     def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
-        """An env action: mu(s) if ``deterministic``, uniform during warm-up, else clip(a), a ~ pi(.|s)."""
-        if deterministic:
-            with torch.no_grad():
-                mean, _ = self.actor(self._obs_tensor(obs))
-            unit = mean[0].numpy()
-        elif self.env_steps < self.config.warmup_steps:
-            unit = self._rng.uniform(-1.0, 1.0, size=self.act_dim)
-        else:
-            with torch.no_grad():
-                mean, scale_tril = self.actor(self._obs_tensor(obs))
-                action = sample_actions(mean, scale_tril, 1, generator=self._act_generator)
-            unit = action[0, 0].clamp(-1.0, 1.0).numpy()
-        return self.action_scale.to_env(unit)
+        if not deterministic:
+            raise SuiteError("a member's final policy acts deterministically only")
+        obs_tensor = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, -1))
+        with torch.inference_mode():
+            mean, _ = self.actor(obs_tensor)
+        return self.action_scale.to_env(mean[0].numpy())
 
     def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
-        """Store the transition (action in the unit box) and schedule updates."""
-        transition = self.action_scale.unit_transition(transition)
-        self.buffer.add(transition)
-        self.env_steps += 1
-        self.episodes_done += len(finished_episodes)
-        self._pending_updates += gradient_steps_due(self.env_steps, self.config)
+        raise SuiteError("a member's final policy does not learn")
 
     def update(self) -> dict[str, float]:
-        """Take the updates that are due; their mean diagnostics, or {} if none."""
-        steps, self._pending_updates = self._pending_updates, 0
-        if steps == 0 or len(self.buffer) < self.config.batch_size:
-            return {}
-        totals: dict[str, float] = {}
-        for _ in range(steps):
-            for key, value in self._update_step().items():
-                totals[key] = totals.get(key, 0.0) + value
-        return {key: value / steps for key, value in totals.items()}
-
-    # -- learning ----------------------------------------------------------------
-
-    def _q_values(
-        self, critic: nn.Module, obs: torch.Tensor, actions: torch.Tensor, aggregation: str
-    ) -> torch.Tensor:
-        """agg_i Q^i(s, clip(a_k)) for S actions per state: (B, obs_dim), (B, S, A) -> (B, S)."""
-        batch, samples, _ = actions.shape
-        repeated = obs.unsqueeze(1).expand(batch, samples, self.obs_dim).reshape(-1, self.obs_dim)
-        q1, q2 = critic(repeated, actions.clamp(-1.0, 1.0).reshape(-1, self.act_dim))
-        return aggregate_twin(q1, q2, aggregation).reshape(batch, samples)
-
-    def _update_step(self) -> dict[str, float]:
-        config = self.config
-        batch = self.buffer.sample(config.batch_size, self._sample_rng)
-        generator = self._update_generator
-
-        # (4.6a-c) policy evaluation of both critics, next actions from pi_old
-        with torch.no_grad():
-            next_mean, next_scale_tril = self.actor_target(batch.next_obs)
-            next_actions = sample_actions(
-                next_mean, next_scale_tril, config.next_action_samples, generator=generator
-            )  # (B, K', A)
-            next_q_reward = self._q_values(self.critic_target, batch.next_obs, next_actions, "min")
-            next_q_cost = self._q_values(
-                self.cost_critic_target, batch.next_obs, next_actions, config.cost_aggregation
-            )  # (B, K') each
-            target_reward, target_cost = critic_targets(
-                batch.reward, batch.cost, batch.done, next_q_reward, next_q_cost, gamma=config.gamma
-            )  # (B,) each
-        q1, q2 = self.critic(batch.obs, batch.action)  # (B,) each
-        loss_critic = critic_loss(q1, q2, target_reward)
-        optimizer_step(self.critic_optimizer, loss_critic)
-        cost_q1, cost_q2 = self.cost_critic(batch.obs, batch.action)
-        loss_cost_critic = critic_loss(cost_q1, cost_q2, target_cost)
-        optimizer_step(self.cost_critic_optimizer, loss_cost_critic)
-
-        # (4.6d-f) E-step: K samples from pi_old, scored by the target critics
-        with torch.no_grad():
-            mean_old, scale_tril_old = self.actor_target(batch.obs)  # (B, A), (B, A, A)
-            actions = sample_actions(
-                mean_old, scale_tril_old, config.action_samples, generator=generator
-            )  # (B, K, A)
-            q_reward = self._q_values(self.critic_target, batch.obs, actions, "min")  # (B, K)
-            q_cost = self._q_values(
-                self.cost_critic_target, batch.obs, actions, config.cost_aggregation
-            )  # (B, K)
-        dual = solve_e_step_dual(
-            q_reward.numpy(),
-            q_cost.numpy(),
-            epsilon=config.epsilon,
-            q_cost_limit=self.q_cost_limit,
-            lam_max=config.lam_max,
-            initial_eta=self.eta,
-            initial_lam=self.lam,
-            eta_bounds=(config.eta_min, config.eta_max),
-            method=config.dual_method,
-            max_iterations=config.dual_max_iterations,
-            tolerance=config.dual_tolerance,
-        )
-        self.eta, self.lam = dual.eta, dual.lam
-        weights = e_step_weights(q_reward, q_cost, self.eta, self.lam)  # (B, K)
-
-        # (4.6g-j) M-step
-        multipliers, m_step = m_step_iterations(
-            self.actor,
-            self.actor_optimizer,
-            batch.obs,
-            actions,
-            weights,
-            mean_old,
-            scale_tril_old,
-            KLMultipliers(self.alpha_mu, self.alpha_sigma),
-            config,
-        )
-        self.alpha_mu, self.alpha_sigma = multipliers
-
-        # (4.6k) targets
-        soft_update(self.critic_target, self.critic, config.tau)
-        soft_update(self.cost_critic_target, self.cost_critic, config.tau)
-        soft_update(self.actor_target, self.actor, config.tau)
-        self.gradient_updates += 1
-
-        with torch.no_grad():
-            kl_to_uniform = weights_kl_to_uniform(weights)
-            return {
-                "critic_loss": float(loss_critic.item()),
-                "cost_critic_loss": float(loss_cost_critic.item()),
-                "q_mean": float(0.5 * (q1.detach().mean() + q2.detach().mean()).item()),
-                "q_cost_mean": float(
-                    0.5 * (cost_q1.detach().mean() + cost_q2.detach().mean()).item()
-                ),
-                "eta": self.eta,
-                "lam": self.lam,
-                "dual_iterations": float(dual.iterations),
-                "e_step_kl": float(kl_to_uniform.mean().item()),
-                "weights_entropy": float(weights_entropy(weights).mean().item()),
-                "weighted_q_cost": float((weights * q_cost).sum(dim=-1).mean().item()),
-                "q_cost_limit": self.q_cost_limit,
-                **m_step,
-            }
-
-    def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, self.obs_dim))
-
-    # -- checkpoints -------------------------------------------------------------
+        return {}
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training identically, as a deep copy.
-
-        Holds only tensors, plain containers and numbers, so it survives
-        ``torch.save`` / ``torch.load(..., weights_only=True)``.
-        """
-        return copy.deepcopy(
-            {
-                "actor": self.actor.state_dict(),
-                "actor_target": self.actor_target.state_dict(),
-                "critic": self.critic.state_dict(),
-                "critic_target": self.critic_target.state_dict(),
-                "cost_critic": self.cost_critic.state_dict(),
-                "cost_critic_target": self.cost_critic_target.state_dict(),
-                "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict(),
-                "cost_critic_optimizer": self.cost_critic_optimizer.state_dict(),
-                "buffer": self.buffer.state_dict(),
-                "duals": {
-                    "eta": self.eta,
-                    "lam": self.lam,
-                    "alpha_mu": self.alpha_mu,
-                    "alpha_sigma": self.alpha_sigma,
-                },
-                "counters": {
-                    "env_steps": self.env_steps,
-                    "episodes_done": self.episodes_done,
-                    "gradient_updates": self.gradient_updates,
-                    "pending_updates": self._pending_updates,
-                },
-                **streams_state(
-                    rng=self._rng,
-                    sample_rng=self._sample_rng,
-                    act_generator=self._act_generator,
-                    update_generator=self._update_generator,
-                ),
-            }
-        )
+        return {"actor": self.actor.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a state from :meth:`state_dict` (same spaces and config)."""
         self.actor.load_state_dict(state["actor"])
-        self.actor_target.load_state_dict(state["actor_target"])
-        self.critic.load_state_dict(state["critic"])
-        self.critic_target.load_state_dict(state["critic_target"])
-        self.cost_critic.load_state_dict(state["cost_critic"])
-        self.cost_critic_target.load_state_dict(state["cost_critic_target"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.cost_critic_optimizer.load_state_dict(state["cost_critic_optimizer"])
-        self.buffer.load_state_dict(state["buffer"])
-        duals = state["duals"]
-        self.eta = float(duals["eta"])
-        self.lam = float(duals["lam"])
-        self.alpha_mu = float(duals["alpha_mu"])
-        self.alpha_sigma = float(duals["alpha_sigma"])
-        counters = state["counters"]
-        self.env_steps = int(counters["env_steps"])
-        self.episodes_done = int(counters["episodes_done"])
-        self.gradient_updates = int(counters["gradient_updates"])
-        self._pending_updates = int(counters["pending_updates"])
-        load_streams_state(
-            state,
-            rng=self._rng,
-            sample_rng=self._sample_rng,
-            act_generator=self._act_generator,
-            update_generator=self._update_generator,
+
+
+# ---------------------------------------------------------------------------
+# The target critics' pass
+# ---------------------------------------------------------------------------
+
+# x <- relu(x + y) in one pass (an ATen op for the JIT's fusions); None if this torch lacks it.
+_ADD_RELU = getattr(torch.ops.aten, "_add_relu_", None)
+
+# Rows (state-action pairs) per chunk of the target critics' pass: 2048 x 64
+# float32 activations are 1 MB, which stays in a 2 MB L2 cache between layers.
+_CHUNK_ROWS = 2048
+
+
+def _add_relu_(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """x <- relu(x + y), in place (y broadcast), returning x."""
+    if _ADD_RELU is not None:
+        return _ADD_RELU(x, y)
+    return x.add_(y).relu_()
+
+
+def _member_networks(
+    ensemble: BatchedQEnsemble, member: int
+) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
+    """Head h of ``member`` as its layers' (weight (in, out), bias (out,)), h = 0 .. H - 1."""
+    heads = []
+    for head in range(ensemble.heads):
+        index = member * ensemble.heads + head
+        heads.append(
+            [(layer.weight[index], layer.bias[index, 0]) for layer in ensemble.network.layers]
         )
+    return heads
 
 
-class KLMultipliers(NamedTuple):
-    alpha_mu: float
-    alpha_sigma: float
+@torch.no_grad()
+def target_q_values(
+    reward_critic: BatchedQEnsemble,
+    cost_critic: BatchedQEnsemble,
+    groups: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    members: Sequence[int],
+    *,
+    cost_aggregation: str,
+    activation: str,
+    chunk_rows: int = _CHUNK_ROWS,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """min_i Q_r^i(s, clip(a_j)) and agg_i Q_c^i(s, clip(a_j)) of S actions per state, per member.
+
+    ``groups`` holds (obs (K, N, obs_dim), actions (K, N, S, A)) pairs (their
+    N and S may differ); for each, returns (q_reward, q_cost), both (K, N, S),
+    for every member in ``members``; the other members' rows are zeros (a
+    finished member's networks are skipped).
+    """
+    outputs = []
+    for obs, actions in groups:
+        members_count, states, samples, _ = actions.shape
+        outputs.append(
+            (
+                obs.new_zeros(members_count, states, samples),
+                obs.new_zeros(members_count, states, samples),
+            )
+        )
+    obs_dim = groups[0][0].shape[-1]
+    for member in members:
+        clipped = [actions[member].clamp(-1.0, 1.0) for _, actions in groups]  # (N, S, A) each
+        for critic, slot, aggregation in (
+            (reward_critic, 0, "min"),
+            (cost_critic, 1, cost_aggregation),
+        ):
+            heads = _member_networks(critic, member)
+            for group, ((obs, _), member_actions) in enumerate(zip(groups, clipped)):
+                values = [
+                    _head_values(
+                        layers, obs[member], member_actions, obs_dim, activation, chunk_rows
+                    )
+                    for layers in heads
+                ]  # (N, S) each
+                q = values[0]
+                for other in values[1:]:
+                    q = aggregate_twin(q, other, aggregation)
+                outputs[group][slot][member] = q
+    return outputs
+
+
+def _head_values(
+    layers: list[tuple[torch.Tensor, torch.Tensor]],
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    obs_dim: int,
+    activation: str,
+    chunk_rows: int,
+) -> torch.Tensor:
+    """One Q network on (obs (N, obs_dim), actions (N, S, A) clipped) -> (N, S), in chunks.
+
+    The first layer's obs part W_obs s + b is computed once per state and
+    broadcast over its samples, so per pair only W_act clip(a) is a product.
+    """
+    states, samples, act_dim = actions.shape
+    function = _activation_function(activation)
+    fused_relu = activation == "relu"
+    first_weight, first_bias = layers[0]
+    per_state = torch.addmm(first_bias, obs, first_weight[:obs_dim])  # (N, width) W_obs s + b
+    action_weight = first_weight[obs_dim:]  # (A, width)
+    flat_actions = actions.reshape(states * samples, act_dim)
+    result = obs.new_empty(states, samples)
+    flat_result = result.view(-1)
+    states_per_chunk = max(1, chunk_rows // samples)
+    rows_per_chunk = states_per_chunk * samples
+    last = len(layers) - 1
+    # Activation buffers reused by every chunk (written by out=), so they stay in cache.
+    buffers = [obs.new_empty(rows_per_chunk, weight.shape[1]) for weight, _ in layers[:last]]
+    output_weight = layers[last][0][:, 0]  # (width,)
+    for chunk_actions, chunk_states, chunk_result in zip(
+        flat_actions.split(rows_per_chunk),
+        per_state.split(states_per_chunk),
+        flat_result.split(rows_per_chunk),
+    ):
+        count = chunk_actions.shape[0]
+        if last == 0:
+            hidden = torch.mm(chunk_actions, action_weight)
+            hidden.view(chunk_states.shape[0], samples, -1).add_(chunk_states.unsqueeze(1))
+            chunk_result.copy_(hidden[:, 0])
+            continue
+        out = buffers[0] if count == rows_per_chunk else buffers[0][:count]
+        hidden = torch.mm(chunk_actions, action_weight, out=out)  # (rows, width) W_act clip(a)
+        by_state = hidden.view(chunk_states.shape[0], samples, -1)
+        if fused_relu:  # one pass instead of an add and a ReLU
+            _add_relu_(by_state, chunk_states.unsqueeze(1))
+        else:
+            hidden = function(by_state.add_(chunk_states.unsqueeze(1)).view_as(hidden))
+        for index in range(1, last):
+            weight, bias = layers[index]
+            out = buffers[index] if count == rows_per_chunk else buffers[index][:count]
+            hidden = torch.mm(hidden, weight, out=out)
+            hidden = _add_relu_(hidden, bias) if fused_relu else function(hidden.add_(bias))
+        # the output layer without its bias (a matrix-vector product, faster than
+        # addmv here); the bias is added once, below
+        torch.mv(hidden, output_weight, out=chunk_result)
+    if last > 0:
+        result.add_(layers[last][1])
+    return result
+
+
+# ---------------------------------------------------------------------------
+# The learner
+# ---------------------------------------------------------------------------
+
+# What update() reports per member, in this order.
+CVPO_DIAGNOSTICS = (
+    "critic_loss",
+    "cost_critic_loss",
+    "q_mean",
+    "q_cost_mean",
+    "eta",
+    "lam",
+    "dual_iterations",
+    "e_step_kl",
+    "weights_entropy",
+    "weighted_q_cost",
+    "q_cost_limit",
+    "actor_loss",
+    "weighted_log_likelihood",
+    "kl_mean",
+    "kl_cov",
+    "alpha_mu",
+    "alpha_sigma",
+    "policy_std",
+)
+
+
+def zero_gradients(parameters: Sequence[torch.Tensor]) -> None:
+    """Zero the gradients in place, in one fused call (``zero_grad(set_to_none=False)``
+    without its per-group walk)."""
+    gradients = [parameter.grad for parameter in parameters if parameter.grad is not None]
+    if gradients:
+        torch._foreach_zero_(gradients)
 
 
 def m_step_iterations(
-    actor: CholeskyGaussianActor,
+    actor: BatchedCholeskyGaussianActor,
     optimizer: torch.optim.Optimizer,
     obs: torch.Tensor,
-    actions: torch.Tensor,
-    weights: torch.Tensor,
-    mean_old: torch.Tensor,
-    scale_tril_old: torch.Tensor,
-    multipliers: KLMultipliers,
+    old: OldPolicyTerms,
+    alpha_mu: torch.Tensor,
+    alpha_sigma: torch.Tensor,
     config: CVPOConfig,
-) -> tuple[KLMultipliers, dict[str, float]]:
+    active: Sequence[int],
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
     """(4.6g-j) ``config.m_step_iterations`` steps of (4.6j) then (4.6i) on one batch.
 
-    ``obs`` (B, obs_dim), ``actions`` (B, K, A) and ``weights`` (B, K) from
-    the E-step, the old policy's (B, A), (B, A, A) detached. Updates ``actor``
-    in place; returns the new multipliers and diagnostics, with the KLs
-    measured after the last step.
+    ``obs`` (K, B, obs_dim), ``old`` the E-step's :class:`OldPolicyTerms`;
+    ``alpha_mu``, ``alpha_sigma`` (K,) float64. Updates ``actor`` in place;
+    returns the new multipliers and (K,) diagnostics, the KLs measured after
+    the last step. Raises ``FloatingPointError`` if an ``active`` member's KLs
+    were not finite at some iteration (checked once, after the iterations; a
+    finished member's slot may go non-finite, its results are discarded).
     """
-    alpha_mu, alpha_sigma = multipliers
-    with torch.no_grad():
-        weighted_mean, weighted_covariance = weighted_action_statistics(weights, actions)
+    parameters = [parameter for group in optimizer.param_groups for parameter in group["params"]]
+    measured = []
     for _ in range(config.m_step_iterations):
-        mean, scale_tril = actor(obs)  # (B, A), (B, A, A)
-        terms = m_step_terms(
-            weighted_mean, weighted_covariance, mean_old, scale_tril_old, mean, scale_tril
-        )
+        terms = m_step_terms(old, actor.entries(obs))
         # (4.6j) on the KLs at the current parameters, then (4.6i) with the new alphas
-        kl_mean, kl_cov = float(terms.kl_mean.item()), float(terms.kl_cov.item())
-        if not (math.isfinite(kl_mean) and math.isfinite(kl_cov)):
-            raise FloatingPointError(f"CVPO's M-step KLs are not finite: {kl_mean}, {kl_cov}")
+        kl_mean, kl_cov = terms.kl_mean.detach(), terms.kl_cov.detach()
+        measured.append(kl_mean + kl_cov)
         alpha_mu = kl_multiplier_update(
             alpha_mu, kl_mean, config.kl_mean, lr=config.alpha_mu_lr, upper=config.alpha_mu_max
         )
@@ -943,25 +1126,521 @@ def m_step_iterations(
         )
         loss = m_step_loss(
             terms,
-            alpha_mu=alpha_mu,
-            alpha_sigma=alpha_sigma,
+            alpha_mu=alpha_mu.float(),
+            alpha_sigma=alpha_sigma.float(),
             kl_mean_bound=config.kl_mean,
             kl_cov_bound=config.kl_cov,
-        )
-        optimizer_step(optimizer, loss)
+        )  # (K,)
+        zero_gradients(parameters)
+        loss.sum().backward()
+        optimizer.step()
+    finite = torch.stack(measured).isfinite().all(dim=0)  # (K,)
+    if not bool(finite[list(active)].all()):
+        bad = [k for k in active if not bool(finite[k])]
+        raise FloatingPointError(f"CVPO's M-step KLs are not finite for members {bad}")
     with torch.no_grad():
-        mean, scale_tril = actor(obs)
-        kl_mean_after, kl_cov_after = decoupled_gaussian_kl(
-            mean_old, scale_tril_old, mean, scale_tril
-        )
-        stds = torch.diagonal(scale_tril @ scale_tril.transpose(-2, -1), dim1=-2, dim2=-1).sqrt()
+        new = actor.entries(obs)
+        after = m_step_terms(old, new)
+        # sqrt(diag(L L^T)): the norms of L's rows, (A, K, B)
+        stds = new.scale_tril.pow(2).sum(dim=1).sqrt()
     diagnostics = {
-        "actor_loss": float(loss.item()),
-        "weighted_log_likelihood": float(terms.weighted_log_likelihood.item()),
-        "kl_mean": float(kl_mean_after.mean().item()),
-        "kl_cov": float(kl_cov_after.mean().item()),
+        "actor_loss": loss.detach(),
+        "weighted_log_likelihood": terms.weighted_log_likelihood.detach(),
+        "kl_mean": after.kl_mean,
+        "kl_cov": after.kl_cov,
         "alpha_mu": alpha_mu,
         "alpha_sigma": alpha_sigma,
-        "policy_std": float(stds.mean().item()),
+        # Each member's (A, B) block contiguous, so its sum's order does not depend on K.
+        "policy_std": stds.transpose(0, 1).reshape(stds.shape[1], -1).mean(dim=-1),
     }
-    return KLMultipliers(alpha_mu, alpha_sigma), diagnostics
+    return alpha_mu, alpha_sigma, diagnostics
+
+
+class CVPOLearner:
+    """K CVPO learners (SPEC 4.6) as one ensemble: networks, optimisers, duals, the update.
+
+    Member k's actor, reward twin and cost twin are initialised, in that order,
+    under ``network_seeds[k]``; it draws its update noise from
+    ``update_generators[k]``.
+    """
+
+    def __init__(
+        self,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        config: CVPOConfig,
+        q_cost_limit: float,
+        network_seeds: Sequence[int],
+        update_generators: Sequence[torch.Generator],
+    ) -> None:
+        if len(network_seeds) != len(update_generators) or not network_seeds:
+            raise SuiteError("a learner needs one network seed and one generator per member")
+        self.config = config
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.q_cost_limit = float(q_cost_limit)
+        self.members = len(network_seeds)
+        self.update_generators = list(update_generators)
+
+        def build() -> tuple[CholeskyGaussianActor, TwinQ, TwinQ]:
+            # The construction order: the actor, the reward twin, the cost twin.
+            actor = CholeskyGaussianActor(
+                obs_dim, act_dim, config.actor_hidden, config.activation, config.min_std
+            )
+            critic = TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)
+            cost_critic = TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)
+            return actor, critic, cost_critic
+
+        built = build_members(network_seeds, build)
+        self.actor = BatchedCholeskyGaussianActor.from_actors([member[0] for member in built])
+        self.critic = BatchedQEnsemble.from_twin_qs(
+            [[member[1]] for member in built],
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            activation=config.activation,
+        )
+        self.cost_critic = BatchedQEnsemble.from_twin_qs(
+            [[member[2]] for member in built],
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            activation=config.activation,
+        )
+        self.actor_target = target_copy(self.actor)  # pi_old
+        self.critic_target = target_copy(self.critic)
+        self.cost_critic_target = target_copy(self.cost_critic)
+        self._sources = [
+            *self.critic.parameters(),
+            *self.cost_critic.parameters(),
+            *self.actor.parameters(),
+        ]
+        self._targets = [
+            *self.critic_target.parameters(),
+            *self.cost_critic_target.parameters(),
+            *self.actor_target.parameters(),
+        ]
+        # One Adam per network over the stacked tensors is K independent Adams
+        # (elementwise; member_adam keeps a member's rounding independent of K).
+        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
+        # Both critics in one Adam, a parameter group each (their own learning rates):
+        # Adam is per parameter, so this is two Adams in one call.
+        self.critic_optimizer = member_adam(
+            [
+                {"params": list(self.critic.parameters()), "lr": config.critic_lr},
+                {"params": list(self.cost_critic.parameters()), "lr": config.cost_critic_lr},
+            ]
+        )
+        self._critic_parameters = [*self.critic.parameters(), *self.cost_critic.parameters()]
+        # (4.6e) duals per member, warm-started from update to update.
+        self.eta = [float(config.initial_eta)] * self.members
+        self.lam = [float(config.initial_lam)] * self.members
+        # (4.6j) multipliers per member, float64, carried across updates.
+        self.alpha_mu = torch.zeros(self.members, dtype=torch.float64)
+        self.alpha_sigma = torch.zeros(self.members, dtype=torch.float64)
+
+    @classmethod
+    def from_rngs(
+        cls,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        config: CVPOConfig,
+        q_cost_limit: float,
+        rngs: Sequence[np.random.Generator],
+    ) -> tuple[CVPOLearner, list[MemberStreams]]:
+        """A learner whose member k is built from ``rngs[k]``, and the members' streams."""
+        streams = [member_streams(rng) for rng in rngs]
+        learner = cls(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            config=config,
+            q_cost_limit=q_cost_limit,
+            network_seeds=[stream.network_seed for stream in streams],
+            update_generators=[stream.update_generator for stream in streams],
+        )
+        return learner, streams
+
+    def _noise(self, active: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K, B, S', A) and (K, B, S, A): each active member's draws from its update
+        generator, next actions first, then the E-step's actions; zeros elsewhere."""
+        config = self.config
+        shape_next = (config.batch_size, config.next_action_samples, self.act_dim)
+        shape_e = (config.batch_size, config.action_samples, self.act_dim)
+        noise_next = torch.zeros(self.members, *shape_next)
+        noise_e = torch.zeros(self.members, *shape_e)
+        for k in active:
+            generator = self.update_generators[k]
+            torch.randn(shape_next, generator=generator, out=noise_next[k])
+            torch.randn(shape_e, generator=generator, out=noise_e[k])
+        return noise_next, noise_e
+
+    def _solve_duals(
+        self, q_reward: torch.Tensor, q_cost: torch.Tensor, active: Sequence[int]
+    ) -> torch.Tensor:
+        """(4.6e) each active member's dual from its warm start; its iteration counts (K,)."""
+        config = self.config
+        q_reward_numpy, q_cost_numpy = q_reward.numpy(), q_cost.numpy()
+        iterations = torch.zeros(self.members, dtype=torch.float64)
+        for k in active:
+            dual = solve_e_step_dual(
+                q_reward_numpy[k],
+                q_cost_numpy[k],
+                epsilon=config.epsilon,
+                q_cost_limit=self.q_cost_limit,
+                lam_max=config.lam_max,
+                initial_eta=self.eta[k],
+                initial_lam=self.lam[k],
+                eta_bounds=(config.eta_min, config.eta_max),
+                method=config.dual_method,
+                max_iterations=config.dual_max_iterations,
+                tolerance=config.dual_tolerance,
+            )
+            self.eta[k], self.lam[k] = dual.eta, dual.lam
+            iterations[k] = dual.iterations
+        return iterations
+
+    def update_step(self, batch: MemberBatch, active: Sequence[int]) -> torch.Tensor:
+        """One update of every member; the diagnostics, (len(CVPO_DIAGNOSTICS), K) float64.
+
+        Only the ``active`` members draw noise, solve their duals and have their
+        target-critic values computed; the other slots compute on (discarded).
+        """
+        config = self.config
+        noise_next, noise_e = self._noise(active)
+        batch_size = config.batch_size
+
+        # pi_old on s' and s at once, its samples, and the target critics on all of them
+        # (before the critic step, which does not change pi_old or the targets).
+        with torch.no_grad():
+            policy_old = self.actor_target.entries(
+                torch.cat([batch.next_obs, batch.obs], dim=1)
+            )  # entry-major, over 2B states
+            old = policy_old.narrow(batch_size, batch_size)  # pi_old at s
+            next_actions = torch.stack(
+                sample_entries(policy_old.narrow(0, batch_size), noise_next), dim=-1
+            )  # (K, B, S', A)
+            action_entries = sample_entries(old, noise_e)  # A entries, each (K, B, S)
+            actions = torch.stack(action_entries, dim=-1)  # (K, B, S, A)
+            (next_q_reward, next_q_cost), (q_reward, q_cost) = target_q_values(
+                self.critic_target,
+                self.cost_critic_target,
+                [(batch.next_obs, next_actions), (batch.obs, actions)],
+                active,
+                cost_aggregation=config.cost_aggregation,
+                activation=config.activation,
+            )
+            # (4.6a-b)
+            target_reward, target_cost = critic_targets(
+                batch.reward, batch.cost, batch.done, next_q_reward, next_q_cost, gamma=config.gamma
+            )  # (K, B) each
+
+        # (4.6c) both critics: disjoint graphs, so one backward gives each its own gradients
+        q = self.critic(batch.obs, batch.action)  # (K, 2, B)
+        cost_q = self.cost_critic(batch.obs, batch.action)  # (K, 2, B)
+        loss_critic = twin_critic_loss(q, target_reward)  # (K,)
+        loss_cost_critic = twin_critic_loss(cost_q, target_cost)  # (K,)
+        zero_gradients(self._critic_parameters)
+        (loss_critic.sum() + loss_cost_critic.sum()).backward()
+        self.critic_optimizer.step()
+
+        # (4.6d-f) E-step
+        iterations = self._solve_duals(q_reward, q_cost, active)
+        eta = torch.tensor(self.eta, dtype=torch.float64)  # (K,)
+        lam = torch.tensor(self.lam, dtype=torch.float64)  # (K,)
+        weights = e_step_weights(
+            q_reward, q_cost, eta.float()[:, None, None], lam.float()[:, None, None]
+        )  # (K, B, S)
+
+        # (4.6g-j) M-step
+        with torch.no_grad():
+            old_terms = OldPolicyTerms.of(weights, torch.stack(action_entries), old)
+        self.alpha_mu, self.alpha_sigma, m_step = m_step_iterations(
+            self.actor,
+            self.actor_optimizer,
+            batch.obs,
+            old_terms,
+            self.alpha_mu,
+            self.alpha_sigma,
+            config,
+            active,
+        )
+
+        # (4.6k) targets: both critics' and pi_old, in one fused call
+        polyak_update_(self._targets, self._sources, config.tau)
+
+        with torch.no_grad():
+            e_step = {
+                "critic_loss": loss_critic.detach(),
+                "cost_critic_loss": loss_cost_critic.detach(),
+                "q_mean": q.detach().mean(dim=(1, 2)),
+                "q_cost_mean": cost_q.detach().mean(dim=(1, 2)),
+                "eta": eta,
+                "lam": lam,
+                "dual_iterations": iterations,
+                "e_step_kl": weights_kl_to_uniform(weights).mean(dim=-1),
+                "weights_entropy": weights_entropy(weights).mean(dim=-1),
+                "weighted_q_cost": (weights * q_cost).sum(dim=-1).mean(dim=-1),
+                "q_cost_limit": torch.full((self.members,), self.q_cost_limit, dtype=torch.float64),
+            }
+            values = {**e_step, **m_step}
+            return torch.stack([values[key].double() for key in CVPO_DIAGNOSTICS])
+
+
+# ---------------------------------------------------------------------------
+# The algorithm (suite.types.SeedBatchedAlgorithm)
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class _CVPOMember:
+    """What one member holds besides its networks: streams, replay, counters."""
+
+    rng: np.random.Generator
+    streams: MemberStreams
+    buffer: ReplayBuffer
+    env_steps: int = 0
+    episodes_done: int = 0
+    gradient_updates: int = 0
+    pending_updates: int = 0
+    finished: bool = False
+    final_actor: CholeskyGaussianActor | None = None
+    last_batch: Batch | None = None
+
+
+class CVPO:
+    """K seeds of CVPO (SPEC 4.6) in lockstep: :class:`CVPOLearner` plus, per member,
+    acting, replay and the update schedule.
+
+    Member k draws its streams from ``rngs[k]`` (:func:`member_streams`: the network
+    seed, the action-noise, update-noise and replay-sampling streams), takes its
+    warm-up actions from it, its action noise from its own generator, and samples
+    its own :class:`ReplayBuffer` with its own stream; the update schedule
+    (:func:`gradient_steps_due`) is counted per member. A finished member's slot
+    goes on computing on its last mini-batch with zero noise, its dual not solved
+    and its target-critic values zeros; all of it is discarded.
+    """
+
+    Config = CVPOConfig
+
+    def __init__(
+        self,
+        *,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        task: TaskSpec,
+        config: CVPOConfig,
+        rngs: Sequence[np.random.Generator],
+    ) -> None:
+        if not isinstance(observation_space, gym.spaces.Box):
+            raise SuiteError(f"CVPO needs a Box observation space, got {observation_space!r}")
+        rngs = list(rngs)
+        if not rngs:
+            raise SuiteError("CVPO needs at least one member rng")
+        self.config = config
+        self.task = task
+        self.action_scale = ActionScale.from_space(action_space)
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.act_dim = self.action_scale.act_dim
+        self.q_cost_limit = q_cost_limit_for(config, task)
+        self.members = len(rngs)
+        self.learner, streams = CVPOLearner.from_rngs(
+            obs_dim=self.obs_dim,
+            act_dim=self.act_dim,
+            config=config,
+            q_cost_limit=self.q_cost_limit,
+            rngs=rngs,
+        )
+        self._members = [
+            _CVPOMember(
+                rng, member_stream, ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity)
+            )
+            for rng, member_stream in zip(rngs, streams)
+        ]
+
+    # -- the SeedBatchedAlgorithm protocol ---------------------------------------
+
+    def act(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
+        """Uniform during a member's warm-up (from its rng), else clip(a), a ~ pi(.|s) with its noise."""
+        units = np.zeros((self.members, self.act_dim))
+        warmup = self.config.warmup_steps
+        learning = [k for k in active if self._members[k].env_steps >= warmup]
+        for k in active:
+            if self._members[k].env_steps < warmup:
+                units[k] = self._members[k].rng.uniform(-1.0, 1.0, size=self.act_dim)
+        if learning:
+            # Each member's noise: randn((1, 1, A)) from its action generator.
+            noise = torch.zeros(self.members, 1, 1, self.act_dim)  # the others' rows: unused
+            for k in learning:
+                noise[k] = torch.randn(
+                    (1, 1, self.act_dim), generator=self._members[k].streams.act_generator
+                )
+            obs_tensor = torch.as_tensor(
+                np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
+            )
+            with torch.inference_mode():
+                mean, scale_tril = self.learner.actor(obs_tensor)  # (K, 1, A), (K, 1, A, A)
+                action = sample_actions(mean, scale_tril, noise)  # (K, 1, 1, A)
+            sampled = action[:, 0, 0].clamp(-1.0, 1.0).numpy()
+            for k in learning:
+                units[k] = sampled[k]
+        return np.stack([self.action_scale.to_env(unit) for unit in units])
+
+    def observe(
+        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
+    ) -> None:
+        """Store the transition (action in the unit box), count, schedule updates."""
+        state = self._members[member]
+        transition = self.action_scale.unit_transition(transition)
+        state.buffer.add(transition)
+        state.env_steps += 1
+        state.episodes_done += len(finished_episodes)
+        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
+
+    def update(self, active: list[int]) -> list[dict[str, float]]:
+        """The updates due, for every active member at once; each member's mean diagnostics."""
+        reports: list[dict[str, float]] = [{} for _ in range(self.members)]
+        active = list(active)
+        pending = {k: self._members[k].pending_updates for k in active}
+        for k in active:
+            self._members[k].pending_updates = 0
+        steps = lockstep_steps(pending)
+        if steps == 0 or len(self._members[active[0]].buffer) < self.config.batch_size:
+            return reports
+        totals = torch.zeros(len(CVPO_DIAGNOSTICS), self.members, dtype=torch.float64)
+        for _ in range(steps):
+            totals += self.learner.update_step(self._member_batch(active), active)
+            for k in active:
+                self._members[k].gradient_updates += 1
+        means = (totals / steps).tolist()
+        for k in active:
+            reports[k] = {key: means[index][k] for index, key in enumerate(CVPO_DIAGNOSTICS)}
+        return reports
+
+    def finish(self, member: int) -> None:
+        state = self._members[member]
+        state.finished = True
+        state.final_actor = self.learner.actor.member_actor(member)
+
+    def policy(self, member: int) -> CholeskyActorPolicy:
+        final_actor = self._members[member].final_actor
+        if final_actor is None:
+            raise SuiteError(f"member {member} has not finished; it has no final policy yet")
+        return CholeskyActorPolicy(final_actor, self.action_scale)
+
+    def _member_batch(self, active: Sequence[int]) -> MemberBatch:
+        """An active member samples its own buffer with its own stream; another member's
+        slot gets its last batch again, or zeros if it never learned (discarded)."""
+        batches = []
+        for k, state in enumerate(self._members):
+            if k in active:
+                state.last_batch = state.buffer.sample(
+                    self.config.batch_size, state.streams.sample_rng
+                )
+            elif state.last_batch is None:
+                state.last_batch = _zero_batch(self.config.batch_size, self.obs_dim, self.act_dim)
+            batches.append(state.last_batch)
+        return MemberBatch.stack(batches)
+
+    # -- checkpoints -------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue every member identically, as a deep copy.
+
+        Holds only tensors, plain containers and numbers (``torch.load(...,
+        weights_only=True)`` reads it). A finished member's last mini-batch is
+        saved too, so that its (discarded) slot also computes on as before.
+        """
+        learner = self.learner
+        members = []
+        for k, state in enumerate(self._members):
+            last_batch = state.last_batch
+            members.append(
+                {
+                    "buffer": state.buffer.state_dict(),
+                    "last_batch": (
+                        None
+                        if last_batch is None
+                        else {
+                            field.name: getattr(last_batch, field.name)
+                            for field in dataclasses.fields(last_batch)
+                        }
+                    ),
+                    "duals": {"eta": learner.eta[k], "lam": learner.lam[k]},
+                    "counters": {
+                        "env_steps": state.env_steps,
+                        "episodes_done": state.episodes_done,
+                        "gradient_updates": state.gradient_updates,
+                        "pending_updates": state.pending_updates,
+                        "finished": state.finished,
+                    },
+                    "final_actor": (
+                        None if state.final_actor is None else state.final_actor.state_dict()
+                    ),
+                    **state.streams.state(state.rng),
+                }
+            )
+        return copy.deepcopy(
+            {
+                "actor": learner.actor.state_dict(),
+                "actor_target": learner.actor_target.state_dict(),
+                "critic": learner.critic.state_dict(),
+                "critic_target": learner.critic_target.state_dict(),
+                "cost_critic": learner.cost_critic.state_dict(),
+                "cost_critic_target": learner.cost_critic_target.state_dict(),
+                "actor_optimizer": learner.actor_optimizer.state_dict(),
+                "critic_optimizer": learner.critic_optimizer.state_dict(),
+                "alpha_mu": learner.alpha_mu,
+                "alpha_sigma": learner.alpha_sigma,
+                "members": members,
+            }
+        )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
+        if len(state["members"]) != self.members:
+            raise SuiteError(
+                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
+            )
+        learner = self.learner
+        learner.actor.load_state_dict(state["actor"])
+        learner.actor_target.load_state_dict(state["actor_target"])
+        learner.critic.load_state_dict(state["critic"])
+        learner.critic_target.load_state_dict(state["critic_target"])
+        learner.cost_critic.load_state_dict(state["cost_critic"])
+        learner.cost_critic_target.load_state_dict(state["cost_critic_target"])
+        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        learner.alpha_mu = state["alpha_mu"].clone().to(torch.float64)
+        learner.alpha_sigma = state["alpha_sigma"].clone().to(torch.float64)
+        for k, (member, saved) in enumerate(zip(self._members, state["members"])):
+            member.buffer.load_state_dict(saved["buffer"])
+            learner.eta[k] = float(saved["duals"]["eta"])
+            learner.lam[k] = float(saved["duals"]["lam"])
+            counters = saved["counters"]
+            member.env_steps = int(counters["env_steps"])
+            member.episodes_done = int(counters["episodes_done"])
+            member.gradient_updates = int(counters["gradient_updates"])
+            member.pending_updates = int(counters["pending_updates"])
+            member.finished = bool(counters["finished"])
+            member.last_batch = (
+                None if saved["last_batch"] is None else Batch(**saved["last_batch"])
+            )
+            member.final_actor = None
+            if saved["final_actor"] is not None:
+                member.final_actor = learner.actor.member_actor(0)
+                member.final_actor.load_state_dict(saved["final_actor"])
+            member.streams.load_state(saved, member.rng)
+
+
+def _zero_batch(batch_size: int, obs_dim: int, act_dim: int) -> Batch:
+    """A mini-batch of zeros, for the slot of a member that finished before it learned."""
+    zeros = torch.zeros(batch_size)
+    return Batch(
+        obs=torch.zeros(batch_size, obs_dim),
+        action=torch.zeros(batch_size, act_dim),
+        reward=zeros,
+        cost=zeros,
+        next_obs=torch.zeros(batch_size, obs_dim),
+        terminated=zeros,
+        truncated=zeros,
+    )

@@ -1,13 +1,15 @@
-"""DS-AHP-SAC, SPEC 4.2: safe SAC with a dual-stream Q-network and dynamic-AHP tiered replay.
+"""DS-AHP-SAC, SPEC 4.2 (the study's method): K seeds at once (one seed is K = 1).
 
-The study's method ("An improved safe soft actor-critic path planning
-algorithm ... based on a dual-stream Q-network and dynamic AHP"). SAC (SPEC
-4.1, :mod:`algos.sac`) with four changes: a navigation stream and a safety
-stream of twin critics, a curriculum weight lambda_t on the safety term of the
-actor loss, and a replay of four tiers sampled by dynamic AHP weights. The
-labels (4.2a)-(4.2j) are ours, under SPEC section 4.2; done = terminated (a
-truncated step is bootstrapped through, in both streams), expectations are
-batch means over a tiered mini-batch, a' ~ pi(.|s'), a~ ~ pi(.|s) reparameterised:
+"An improved safe soft actor-critic path planning algorithm ... based on a
+dual-stream Q-network and dynamic AHP": SAC (SPEC 4.1) with a navigation
+stream and a safety stream of twin critics, a curriculum weight lambda_t on
+the safety term of the actor loss, and a replay of four tiers sampled by
+dynamic AHP weights. The labels (4.2a)-(4.2j) are ours, under SPEC section
+4.2. For every member k = 1..K, with its own tiered mini-batch, temperature
+alpha_k, safety weight lam_k and noise streams (the index k is dropped
+below); done = terminated (a truncated step bootstraps, in both streams),
+expectations are batch means within a member, a' ~ pi(.|s'), a~ ~ pi(.|s)
+reparameterised, and the optimised objective is the sum over members:
 
     (4.2a) navigation target  y_nav  = r + gamma (1 - done) (min_i Q_nav_targ^i(s', a') - alpha log pi(a'|s'))
     (4.2b) safety target      y_safe = c + gamma (1 - done) agg_i Q_safe_targ^i(s', a')      (no entropy term)
@@ -29,11 +31,11 @@ importance weights on, each MSE of (4.2c) becomes E[w (Q - y)^2]; the actor loss
 is never weighted. A transition's TD error for u2 is |delta_nav| + |delta_safe|,
 each averaged over its twin critics, taken from the pre-update critics of (4.2c).
 
-Progress p = episodes completed / ``task.episodes`` drives (4.2g) and (4.2h).
-One gradient step does (4.2c) on both streams, then the EMA update of the
-sampled tiers, then (4.2d) against the updated critics, then (4.2e), then
-(4.2f). Steps start after the warm-up and come every ``update_every`` env steps,
-as in SAC.
+Progress p = member k's episodes completed / ``task.episodes`` drives (4.2g)
+and (4.2h). One gradient step does (4.2c) on both streams, then each member's
+u2 EMAs from its TD errors, then (4.2d) against the updated critics, then
+(4.2e), then (4.2f). Steps start after the warm-up and come every
+``update_every`` env steps, as in SAC.
 
 The ``no-ds`` ablation (``critic="single-stream-lagrangian"``) keeps the
 tiered AHP replay and replaces the two streams by the critic of SPEC 4.3's
@@ -42,21 +44,45 @@ tiered AHP replay and replaces the two streams by the critic of SPEC 4.3's
     (4.3-single) y = (r - lam c) + gamma (1 - done) (min_i Q_targ^i(s', a') - alpha log pi(a'|s'))
                  L_actor = E[alpha log pi(a~|s) - min_i Q^i(s, a~)]
 
-with lam the Lagrange multiplier of :mod:`algos.common.lagrange` (lr 0.01,
+with lam member k's Lagrange multiplier (:mod:`algos.common.lagrange`; lr 0.01,
 clipped to [0, 1.5], limit ``task.cost_limit`` per step). **[ours]** Its
 "average cost" is the cost rate (episode cost / length) of each finished
 episode, one multiplier step per episode (``multiplier_cost="episode"``); the
 alternative ``"batch"`` steps it after every gradient step on the mini-batch's
 mean cost, which the AHP weights bias towards the costly tiers.
+
+Why the code is shaped so:
+
+- **One ensemble.** One actor and one Q ensemble of H = 4 heads per member
+  (:mod:`algos.common.ensemble`; heads 0, 1 the navigation twin, 2, 3 the
+  safety twin; H = 2 in no-ds), so each of a step's three critic passes is one
+  fused pass over K * H networks; heads share only their input, so the streams
+  stay independent networks. Member k's parameters enter only its own loss
+  term and Adam is elementwise, so a member's run does not depend on which or
+  how many other seeds share its batch (tested bit for bit).
+- **Streams.** Member k draws from ``rngs[k]`` what SAC's members draw
+  (:func:`~algos.common.sac_family.member_streams`): the network seed (actor,
+  navigation twin, safety twin built under it), the action-noise, update-noise
+  and replay-sampling generators; warm-up actions come from ``rngs[k]``. Per
+  step it draws from its sampling generator its tier counts and rows, then
+  from its update generator the noise of a' ~ pi(.|s'), then of a~ ~ pi(.|s);
+  the learner takes that noise as arguments, so finished members draw nothing.
+- **Batches.** Each member's rows are gathered straight into its slot of one
+  preallocated stacked batch (:meth:`TieredReplay.gather_into`).
+- **Lockstep.** All active members are due the same gradient steps, and the
+  ensemble's Adam has one step count: that they all hold a batch at the same
+  time needs ``tier_capacity >= batch_size``, so a smaller capacity is refused.
+- **Finished members** keep their slot, which recomputes its last batch and
+  noise; what it produces is discarded (their policy was copied out at ``finish``).
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
-import itertools
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -64,7 +90,13 @@ import numpy as np
 import torch
 
 from algos.common.ahp import ahp_weights
-from algos.common.buffers import Batch
+from algos.common.ensemble import (
+    BatchedQEnsemble,
+    BatchedSquashedGaussianActor,
+    build_members,
+    member_adam,
+    polyak_update_,
+)
 from algos.common.lagrange import LagrangeMultiplier
 from algos.common.networks import (
     LOG_STD_MAX,
@@ -74,10 +106,23 @@ from algos.common.networks import (
     TwinQ,
     frozen_parameters,
     gradient_steps_due,
-    optimizer_step,
-    parameter_list,
-    soft_update,
     target_copy,
+)
+from algos.common.sac_family import (
+    TWIN_AGGREGATIONS,
+    DeterministicActorPolicy,
+    MemberBatch,
+    MemberStreams,
+    SACConfig,
+    actor_loss,
+    aggregate_twin,
+    bellman_target,
+    lockstep_steps,
+    member_streams,
+    soft_critic_target,
+    temperature_gradient,
+    temperature_loss,
+    twin_critic_loss,
 )
 from algos.common.schedules import (
     check_beta_schedule,
@@ -85,14 +130,8 @@ from algos.common.schedules import (
     curriculum_lambda,
 )
 from algos.common.schedules import progress as training_progress
-from algos.common.seeding import (
-    derive_seed,
-    load_streams_state,
-    streams_state,
-    torch_generator,
-    torch_seeded,
-)
 from algos.common.tiered_replay import (
+    NUM_TIERS,
     REWARD_PERCENTILE,
     REWARD_WINDOW,
     TD_EMA_RATE,
@@ -101,19 +140,14 @@ from algos.common.tiered_replay import (
     WEIGHT_INTERVAL,
     WEIGHTINGS,
     TieredReplay,
-)
-from algos.sac import (
-    SACConfig,
-    Temperature,
-    actor_loss,
-    bellman_target,
-    critic_loss,
-    soft_critic_target,
+    importance_weights,
 )
 from suite.errors import SuiteError
 from suite.types import EpisodeRecord, TaskSpec, Transition
 
-SAFETY_AGGREGATIONS = ("min", "mean", "max")
+__all__ = ["DSAHPSAC", "SPEC_COMPARISON_MATRIX", "DSAHPSACConfig", "DSAHPSACLearner"]
+
+SAFETY_AGGREGATIONS = TWIN_AGGREGATIONS
 CRITIC_MODES = ("dual-stream", "single-stream-lagrangian")
 MULTIPLIER_COSTS = ("episode", "batch")
 
@@ -125,20 +159,16 @@ SPEC_COMPARISON_MATRIX: tuple[tuple[float, ...], ...] = (
     (7.0, 9.0, 3.0, 1.0),
 )
 
-# ---------------------------------------------------------------------------
-# Loss maths (pure functions on tensors; shapes: B = batch size)
-# ---------------------------------------------------------------------------
+# The Q ensemble's heads of a member: the navigation twin, then the safety twin.
+NAVIGATION_HEADS = slice(0, 2)
+SAFETY_HEADS = slice(2, 4)
 
-
-def aggregate_twin(q1: torch.Tensor, q2: torch.Tensor, aggregation: str) -> torch.Tensor:
-    """min, mean or max of a twin pair elementwise; (B,) each, (B,) out."""
-    if aggregation == "min":
-        return torch.minimum(q1, q2)
-    if aggregation == "mean":
-        return 0.5 * (q1 + q2)
-    if aggregation == "max":
-        return torch.maximum(q1, q2)
-    raise ValueError(f"unknown aggregation {aggregation!r}; choose one of {SAFETY_AGGREGATIONS}")
+# ---------------------------------------------------------------------------
+# Loss maths: pure functions; ... is any leading shape ((K,) for K members, or
+# none), B the batch (the last axis, over which expectations are means), and
+# q (..., H, B) the values of H heads: the navigation twin's, then (H = 4) the
+# safety twin's
+# ---------------------------------------------------------------------------
 
 
 def navigation_target(
@@ -151,7 +181,8 @@ def navigation_target(
     gamma: float,
     alpha: float | torch.Tensor,
 ) -> torch.Tensor:
-    """(4.2a) y_nav, SAC's soft clipped double-Q target (4.1a); all (B,). Call under no_grad."""
+    """(4.2a) y_nav, SAC's soft clipped double-Q target (4.1a); all (..., B), alpha a
+    float or (..., 1). Call under no_grad."""
     return soft_critic_target(
         reward, done, next_q1, next_q2, next_log_prob, gamma=gamma, alpha=alpha
     )
@@ -166,74 +197,82 @@ def safety_target(
     gamma: float,
     aggregation: str = "min",
 ) -> torch.Tensor:
-    """(4.2b) y_safe = c + gamma (1 - done) agg(Q_safe_targ^1, Q_safe_targ^2)(s', a'); no entropy; (B,)."""
+    """(4.2b) y_safe = c + gamma (1 - done) agg(Q_safe_targ^1, Q_safe_targ^2)(s', a'); no
+    entropy; all (..., B)."""
     return bellman_target(cost, done, aggregate_twin(next_q1, next_q2, aggregation), gamma=gamma)
 
 
-def penalised_reward(reward: torch.Tensor, cost: torch.Tensor, lam: float) -> torch.Tensor:
-    """(4.3-single) r - lam * c, (B,)."""
+def penalised_reward(
+    reward: torch.Tensor, cost: torch.Tensor, lam: float | torch.Tensor
+) -> torch.Tensor:
+    """(4.3-single) r - lam c: reward, cost (..., B), lam a float or (..., 1)."""
     return reward - lam * cost
 
 
 def twin_mse(
-    q1: torch.Tensor, q2: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None
+    q: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """MSE(Q^1, y) + MSE(Q^2, y), or with importance ``weights`` E[w (Q^1 - y)^2] + E[w (Q^2 - y)^2]; (B,) in."""
+    """MSE(Q^1, y) + MSE(Q^2, y), or with importance ``weights`` E[w (Q^1 - y)^2] + E[w (Q^2 - y)^2]:
+    q (..., 2, B), target and weights (..., B), target detached -> (...)."""
     if weights is None:
-        return critic_loss(q1, q2, target)  # (4.1b)
-    return (weights * (q1 - target).pow(2)).mean() + (weights * (q2 - target).pow(2)).mean()
+        return twin_critic_loss(q, target)  # (4.1b)
+    return (weights.unsqueeze(-2) * (q - target.unsqueeze(-2)).square()).mean(dim=-1).sum(dim=-1)
 
 
 def dual_stream_critic_loss(
-    nav_q1: torch.Tensor,
-    nav_q2: torch.Tensor,
+    q: torch.Tensor,
     nav_target: torch.Tensor,
-    safe_q1: torch.Tensor,
-    safe_q2: torch.Tensor,
     safe_target: torch.Tensor,
     weights: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(4.2c) (L_critic, L_nav, L_safe) with L_critic = L_nav + L_safe; inputs (B,), targets detached."""
-    nav_loss = twin_mse(nav_q1, nav_q2, nav_target, weights)
-    safe_loss = twin_mse(safe_q1, safe_q2, safe_target, weights)
+    """(4.2c) (L_critic, L_nav, L_safe), L_critic = L_nav + L_safe, each (...): q (..., 4, B),
+    targets and weights (..., B), targets detached."""
+    nav_loss = twin_mse(q[..., NAVIGATION_HEADS, :], nav_target, weights)
+    safe_loss = twin_mse(q[..., SAFETY_HEADS, :], safe_target, weights)
     return nav_loss + safe_loss, nav_loss, safe_loss
+
+
+def single_stream_actor_loss(
+    log_prob: torch.Tensor, q: torch.Tensor, alpha: float | torch.Tensor
+) -> torch.Tensor:
+    """SAC's (4.1c) E[alpha log pi - min(Q^1, Q^2)]: log_prob (..., B), q (..., H, B) at a~
+    (its first two heads are used), alpha a float or (..., 1) -> (...)."""
+    return actor_loss(log_prob, torch.minimum(q[..., 0, :], q[..., 1, :]), alpha)
 
 
 def dual_stream_actor_loss(
     log_prob: torch.Tensor,
-    nav_q1: torch.Tensor,
-    nav_q2: torch.Tensor,
-    safe_q1: torch.Tensor,
-    safe_q2: torch.Tensor,
+    q: torch.Tensor,
     *,
     alpha: float | torch.Tensor,
-    lam: float,
+    lam: float | torch.Tensor,
     aggregation: str = "min",
 ) -> torch.Tensor:
-    """(4.2d) E[alpha log pi - min(Q_nav^1, Q_nav^2) + lam * agg(Q_safe^1, Q_safe^2)]; inputs (B,).
+    """(4.2d) E[alpha log pi - min(Q_nav^1, Q_nav^2) + lam agg(Q_safe^1, Q_safe^2)] -> (...):
+    log_prob (..., B), q (..., 4, B) at a~, alpha a float or (..., 1), lam a float or (...).
 
-    Equals SAC's actor loss (4.1c) plus lam times the mean aggregated safety
+    Written as SAC's actor loss (4.1c) plus lam times the mean aggregated safety
     value, since the expectation is linear.
     """
-    safety = aggregate_twin(safe_q1, safe_q2, aggregation)  # (B,)
-    return actor_loss(log_prob, nav_q1, nav_q2, alpha) + lam * safety.mean()
+    safety = aggregate_twin(q[..., 2, :], q[..., 3, :], aggregation)  # (..., B)
+    return single_stream_actor_loss(log_prob, q, alpha) + lam * safety.mean(dim=-1)
 
 
-def absolute_td_error(q1: torch.Tensor, q2: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """|delta| averaged over a twin pair: (|Q^1 - y| + |Q^2 - y|) / 2, (B,), detached."""
-    return 0.5 * ((q1 - target).abs() + (q2 - target).abs()).detach()
+def twin_absolute_error(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """|delta| averaged over a twin: (|Q^1 - y| + |Q^2 - y|) / 2, q (..., 2, B), target
+    (..., B) -> (..., B), detached."""
+    return 0.5 * ((q[..., 0, :] - target).abs() + (q[..., 1, :] - target).abs()).detach()
 
 
-@dataclass(frozen=True)
-class CriticLosses:
-    """The critic losses of one mini-batch and what the replay and the diagnostics need."""
-
-    total: torch.Tensor  # () L_critic, (4.2c) or (4.3-single)
-    navigation: torch.Tensor  # () L_nav (the single stream's loss in no-ds)
-    safety: torch.Tensor | None  # () L_safe; None in no-ds
-    td_error: np.ndarray  # (B,) |delta_nav| + |delta_safe| (|delta| in no-ds), for u2
-    q_nav_mean: float
-    q_safe_mean: float | None
+def td_errors(
+    q: torch.Tensor, nav_target: torch.Tensor, safe_target: torch.Tensor | None
+) -> torch.Tensor:
+    """u2's |delta_nav| + |delta_safe| (|delta| alone in no-ds, ``safe_target`` None), each
+    averaged over its twin: q (..., H, B) of the pre-update critics, targets (..., B) -> (..., B)."""
+    error = twin_absolute_error(q[..., NAVIGATION_HEADS, :], nav_target)
+    if safe_target is not None:
+        error = error + twin_absolute_error(q[..., SAFETY_HEADS, :], safe_target)
+    return error
 
 
 # ---------------------------------------------------------------------------
@@ -376,7 +415,7 @@ class DSAHPSACConfig:
 def make_tiered_replay(
     config: DSAHPSACConfig, obs_dim: int, act_dim: int, safety_urgency: Sequence[float]
 ) -> TieredReplay:
-    """The four-tier replay of one DS-AHP-SAC run (its seed-batched members use it too)."""
+    """The four-tier replay of one member (its own tiers, r30 window, EMAs and W)."""
     return TieredReplay(
         obs_dim,
         act_dim,
@@ -398,12 +437,268 @@ def make_tiered_replay(
 
 
 # ---------------------------------------------------------------------------
-# The algorithm
+# The learner
 # ---------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class CriticLosses:
+    """The critic losses of one stacked mini-batch, and what the replay and the diagnostics need."""
+
+    total: torch.Tensor  # (K,) L_critic, (4.2c) or (4.3-single), with its graph
+    navigation: torch.Tensor  # (K,) L_nav (the single stream's loss in no-ds)
+    safety: torch.Tensor | None  # (K,) L_safe; None in no-ds
+    td_error: torch.Tensor  # (K, B) |delta_nav| + |delta_safe| (|delta| in no-ds), for u2
+    q: torch.Tensor  # (K, H, B) the pre-update critics at (s, a), detached
+
+
+class DSAHPSACLearner:
+    """K DS-AHP-SAC learners (SPEC 4.2), or K no-ds learners, as one ensemble: networks,
+    optimisers, the gradient step.
+
+    Member k's actor, navigation twin, then (dual stream) safety twin are built
+    under ``torch_seeded`` from ``network_seeds[k]``. The step takes its noise as
+    arguments, so the caller decides whose streams are drawn (finished members'
+    are not).
+    """
+
+    def __init__(
+        self, *, obs_dim: int, act_dim: int, config: DSAHPSACConfig, network_seeds: Sequence[int]
+    ) -> None:
+        if not network_seeds:
+            raise SuiteError("a learner needs at least one member")
+        self.config = config
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.members = len(network_seeds)
+        self.dual_stream = config.dual_stream
+
+        def build() -> tuple[SquashedGaussianActor, list[TwinQ]]:
+            # The order of the draws from the network seed: actor, navigation twin, safety twin.
+            actor = SquashedGaussianActor(
+                obs_dim,
+                act_dim,
+                config.actor_hidden,
+                config.activation,
+                config.log_std_min,
+                config.log_std_max,
+            )
+            streams = [TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)]
+            if config.dual_stream:
+                streams.append(TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation))
+            return actor, streams
+
+        built = build_members(network_seeds, build)
+        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in built])
+        # (K, H, B) values: heads 0, 1 navigation; 2, 3 safety (dual stream only).
+        self.critic = BatchedQEnsemble.from_twin_qs(
+            [streams for _, streams in built],
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            activation=config.activation,
+        )
+        self.critic_target = target_copy(self.critic)
+        self._critic_parameters = list(self.critic.parameters())
+        self._target_parameters = list(self.critic_target.parameters())
+        # One Adam per network over the stacked tensors is K independent Adams, and
+        # one over both streams is one per stream (Adam is elementwise).
+        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
+        # alpha_k = exp(log_alpha[k]); Adam over the (K,) tensor is K scalar Adams.
+        initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
+        self.log_alpha = torch.full(
+            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
+        )
+        self.alpha_optimizer = (
+            member_adam([self.log_alpha], lr=config.alpha_lr) if config.autotune_alpha else None
+        )
+        self.target_entropy = (
+            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
+        )
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """alpha per member, detached, (K,)."""
+        return self.log_alpha.detach().exp()
+
+    def critic_losses(
+        self,
+        batch: MemberBatch,
+        *,
+        alpha: torch.Tensor,
+        lam: torch.Tensor,
+        next_noise: torch.Tensor,
+        weights: torch.Tensor | None = None,
+    ) -> CriticLosses:
+        """(4.2a-c), or (4.3-single) in no-ds; the losses keep their graphs.
+
+        ``alpha``, ``lam`` (K,); ``next_noise`` (K, B, act_dim) the standard normal
+        draws of a' ~ pi(.|s'); ``weights`` (K, B) or None. The targets come from
+        the target critics under no_grad, so L_nav reaches only the navigation
+        heads and L_safe only the safety heads.
+        """
+        config = self.config
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample_with_noise(batch.next_obs, next_noise)
+            reward = (
+                batch.reward
+                if self.dual_stream
+                else penalised_reward(batch.reward, batch.cost, lam[:, None])
+            )  # (K, B)
+            next_q = self.critic_target(batch.next_obs, next_action)  # (K, H, B)
+            nav_target = navigation_target(
+                reward,
+                batch.done,
+                next_q[:, 0],
+                next_q[:, 1],
+                next_log_prob,
+                gamma=config.gamma,
+                alpha=alpha[:, None],
+            )  # (K, B)
+            safe_target = (
+                safety_target(
+                    batch.cost,
+                    batch.done,
+                    next_q[:, 2],
+                    next_q[:, 3],
+                    gamma=config.gamma,
+                    aggregation=config.safety_aggregation,
+                )
+                if self.dual_stream
+                else None
+            )  # (K, B)
+        q = self.critic(batch.obs, batch.action)  # (K, H, B)
+        q_detached = q.detach()
+        td_error = td_errors(q_detached, nav_target, safe_target)  # (K, B)
+        if safe_target is None:
+            nav_loss = twin_mse(q[:, NAVIGATION_HEADS], nav_target, weights)  # (K,)
+            return CriticLosses(nav_loss, nav_loss, None, td_error, q_detached)
+        total, nav_loss, safe_loss = dual_stream_critic_loss(q, nav_target, safe_target, weights)
+        return CriticLosses(total, nav_loss, safe_loss, td_error, q_detached)
+
+    def actor_losses(
+        self, obs: torch.Tensor, *, alpha: torch.Tensor, lam: torch.Tensor, noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(4.2d), or SAC's (4.1c) on the single stream in no-ds: the (K,) losses and
+        log pi(a~|s) (K, B); ``noise`` (K, B, act_dim) the draws of a~ ~ pi(.|s)."""
+        action, log_prob = self.actor.sample_with_noise(obs, noise)
+        q = self.critic(obs, action)  # (K, H, B)
+        if not self.dual_stream:
+            return single_stream_actor_loss(log_prob, q, alpha[:, None]), log_prob
+        loss = dual_stream_actor_loss(
+            log_prob, q, alpha=alpha[:, None], lam=lam, aggregation=self.config.safety_aggregation
+        )
+        return loss, log_prob
+
+    def gradient_step(
+        self,
+        batch: MemberBatch,
+        *,
+        lam: torch.Tensor,
+        next_noise: torch.Tensor,
+        noise: torch.Tensor,
+        weights: torch.Tensor | None = None,
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """One gradient step for every member: the diagnostics, detached (K,) tensors, and
+        the TD errors for u2, (K, B), from the pre-update critics.
+
+        ``lam`` (K,) is each member's safety weight for this step (lambda_t, or its
+        multiplier in no-ds); ``next_noise``, ``noise`` (K, B, act_dim) the draws of
+        a' ~ pi(.|s') and a~ ~ pi(.|s); ``weights`` (K, B) or None. Gradients are
+        zeroed in place (``set_to_none=False``): the buffers are reused, not reallocated.
+        """
+        config = self.config
+        alpha = self.alpha  # (K,) fixed for this step
+
+        # (4.2a-c), or (4.3-single) in no-ds
+        losses = self.critic_losses(
+            batch, alpha=alpha, lam=lam, next_noise=next_noise, weights=weights
+        )
+        self.critic_optimizer.zero_grad(set_to_none=False)
+        losses.total.sum().backward()
+        self.critic_optimizer.step()
+
+        # (4.2d) actor, through the updated critics (their weights frozen here)
+        with frozen_parameters(self._critic_parameters):
+            loss_actor, log_prob = self.actor_losses(batch.obs, alpha=alpha, lam=lam, noise=noise)
+            self.actor_optimizer.zero_grad(set_to_none=False)
+            loss_actor.sum().backward()
+            self.actor_optimizer.step()
+
+        # (4.2e) temperature, by its closed-form gradient; (4.2f) both streams' targets
+        log_prob = log_prob.detach()  # (K, B)
+        diagnostics: dict[str, torch.Tensor] = {}
+        if self.alpha_optimizer is not None:
+            diagnostics["alpha_loss"] = temperature_loss(
+                self.log_alpha.detach(), log_prob, self.target_entropy
+            )  # (K,) before the step
+            self.log_alpha.grad = temperature_gradient(log_prob, self.target_entropy)
+            self.alpha_optimizer.step()
+        polyak_update_(self._target_parameters, self._critic_parameters, config.tau)
+
+        head_means = losses.q.mean(dim=-1)  # (K, H)
+        diagnostics.update(
+            critic_loss=losses.total.detach(),
+            nav_critic_loss=losses.navigation.detach(),
+            actor_loss=loss_actor.detach(),
+            alpha=alpha,
+            entropy=-log_prob.mean(dim=-1),
+            q_nav_mean=0.5 * (head_means[:, 0] + head_means[:, 1]),
+        )
+        if losses.safety is not None:
+            diagnostics["safe_critic_loss"] = losses.safety.detach()
+            diagnostics["q_safe_mean"] = 0.5 * (head_means[:, 2] + head_means[:, 3])
+        return diagnostics, losses.td_error
+
+
+# ---------------------------------------------------------------------------
+# The algorithm (suite.types.SeedBatchedAlgorithm)
+# ---------------------------------------------------------------------------
+
+# The fields of a stacked batch, in a Transition's order (as algos.common.buffers).
+_FIELDS = ("obs", "action", "reward", "cost", "next_obs", "terminated", "truncated")
+_TIER_INDEX = np.arange(NUM_TIERS, dtype=np.int64)
+
+# The learner's diagnostics in the order update() reports them, after lam and the replay's.
+_REPORT_ORDER = (
+    "critic_loss",
+    "nav_critic_loss",
+    "actor_loss",
+    "alpha",
+    "entropy",
+    "q_nav_mean",
+    "safe_critic_loss",
+    "q_safe_mean",
+    "alpha_loss",
+)
+
+
+@dataclass
+class MemberState:
+    """What one member holds besides its slice of the networks: streams, replay,
+    multiplier (no-ds), counters."""
+
+    rng: np.random.Generator
+    streams: MemberStreams
+    replay: TieredReplay
+    multiplier: LagrangeMultiplier | None
+    env_steps: int = 0  # transitions observed
+    episodes_done: int = 0  # finished episodes observed
+    gradient_updates: int = 0  # gradient steps taken
+    pending_updates: int = 0  # gradient steps due at the next update()
+    finished: bool = False
+    final_actor: SquashedGaussianActor | None = field(default=None, repr=False)
+
+
 class DSAHPSAC:
-    """DS-AHP-SAC (SPEC 4.2) and its ablations, driven by :func:`suite.rollout.train`."""
+    """K seeds of DS-AHP-SAC (SPEC 4.2, any variant) in lockstep: :class:`DSAHPSACLearner`
+    plus, per member, acting, tiered replay, safety weight and the update schedule.
+
+    Member k draws its streams from ``rngs[k]`` (:func:`member_streams`), its
+    warm-up actions from it, its action noise from its own generator, and
+    samples its own :class:`TieredReplay` with its own stream; its progress,
+    lambda_t, multiplier and update schedule are its own.
+    """
 
     Config = DSAHPSACConfig
 
@@ -414,349 +709,338 @@ class DSAHPSAC:
         action_space: gym.Space,
         task: TaskSpec,
         config: DSAHPSACConfig,
-        rng: np.random.Generator,
+        rngs: Sequence[np.random.Generator],
     ) -> None:
         if not isinstance(observation_space, gym.spaces.Box):
             raise SuiteError(f"DS-AHP-SAC needs a Box observation space, got {observation_space!r}")
+        rngs = list(rngs)
+        if not rngs:
+            raise SuiteError("DS-AHP-SAC needs at least one member (one rng per member)")
+        if config.tier_capacity < config.batch_size:
+            raise SuiteError(
+                f"DS-AHP-SAC needs tier_capacity >= batch_size, got tier_capacity "
+                f"{config.tier_capacity} and batch_size {config.batch_size}: with smaller tiers "
+                "members can hold a batch at different steps, and the ensemble's members must "
+                "take their gradient steps together"
+            )
         self.config = config
         self.task = task
         self.action_scale = ActionScale.from_space(action_space)
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = self.action_scale.act_dim
+        self.members = len(rngs)
         self.ahp = ahp_weights(config.comparison_matrix, method=config.ahp_method)  # u1, CR
 
-        # Every random stream fans out from ``rng``, as in SAC: warm-up actions
-        # use it directly; networks, action noise, update noise and replay
-        # sampling get seeds drawn from it here, once.
-        self._rng = rng
-        network_seed = derive_seed(rng)
-        self._act_generator = torch_generator(derive_seed(rng))
-        self._update_generator = torch_generator(derive_seed(rng))
-        self._sample_rng = np.random.default_rng(derive_seed(rng))
-
-        with torch_seeded(network_seed):
-            self.actor = SquashedGaussianActor(
-                self.obs_dim,
-                self.act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_min,
-                config.log_std_max,
-            )
-            # The navigation stream (the only one in no-ds), then the safety stream.
-            self.nav_critic = TwinQ(
-                self.obs_dim, self.act_dim, config.critic_hidden, config.activation
-            )
-            self.safe_critic = (
-                TwinQ(self.obs_dim, self.act_dim, config.critic_hidden, config.activation)
-                if config.dual_stream
-                else None
-            )
-        self.nav_critic_target = target_copy(self.nav_critic)
-        self.safe_critic_target = (
-            None if self.safe_critic is None else target_copy(self.safe_critic)
+        streams = [member_streams(rng) for rng in rngs]
+        self.learner = DSAHPSACLearner(
+            obs_dim=self.obs_dim,
+            act_dim=self.act_dim,
+            config=config,
+            network_seeds=[stream.network_seed for stream in streams],
         )
-        # Listed once for every gradient step's freeze and polyak updates (see
-        # networks.Parameters); load_state_dict copies into these same tensors.
-        # One list per stream, the navigation stream first.
-        self._critic_parameters = [parameter_list(critic) for critic in self._critics()]
-        self._target_parameters = [
-            parameter_list(target)
-            for target in (self.nav_critic_target, self.safe_critic_target)
-            if target is not None
+        self.member_states = [
+            MemberState(
+                rng,
+                stream,
+                make_tiered_replay(config, self.obs_dim, self.act_dim, self.ahp.weights),
+                self._new_multiplier(),
+            )
+            for rng, stream in zip(rngs, streams)
         ]
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        # One Adam over both streams: Adam is elementwise, so this is the same as
-        # one optimiser per stream, and (4.2c) is one loss.
-        self.critic_optimizer = torch.optim.Adam(
-            itertools.chain(*(critic.parameters() for critic in self._critics())),
-            lr=config.critic_lr,
-        )
-        target_entropy = (
-            -float(self.act_dim) if config.target_entropy is None else config.target_entropy
-        )
-        self.temperature = Temperature(
-            initial_alpha=config.initial_alpha,
-            target_entropy=target_entropy,
-            lr=config.alpha_lr,
-            autotune=config.autotune_alpha,
-        )
-        self.multiplier = (
-            None
-            if config.dual_stream
-            else LagrangeMultiplier(
-                cost_limit=task.cost_limit,
-                initial_value=config.multiplier_init,
-                lr=config.multiplier_lr,
-                lower=0.0,
-                upper=config.multiplier_max,
-            )
-        )
-        self.replay = make_tiered_replay(config, self.obs_dim, self.act_dim, self.ahp.weights)
 
-        self.env_steps = 0  # transitions observed
-        self.episodes_done = 0  # finished episodes observed
-        self.gradient_updates = 0  # gradient steps taken
-        self._pending_updates = 0  # gradient steps due at the next update()
+        # One stacked mini-batch, noise and importance weights, reused every step:
+        # member k's rows are written into slot k (the numpy views share the memory).
+        members, batch = self.members, config.batch_size
+        shapes = {
+            "obs": (members, batch, self.obs_dim),
+            "action": (members, batch, self.act_dim),
+            "next_obs": (members, batch, self.obs_dim),
+        }
+        self._batch_tensors = {
+            name: torch.zeros(shapes.get(name, (members, batch))) for name in _FIELDS
+        }
+        # The fields the learner reads: ``truncated`` is not (a truncated step
+        # bootstraps like any other), so it is not gathered and stays 0.
+        self._batch_arrays = {
+            name: tensor.numpy()
+            for name, tensor in self._batch_tensors.items()
+            if name != "truncated"
+        }
+        self.batch = MemberBatch(**self._batch_tensors)
+        self.next_noise = torch.zeros(members, batch, self.act_dim)  # (K, B, act_dim)
+        self.noise = torch.zeros(members, batch, self.act_dim)  # (K, B, act_dim)
+        self.batch_weights = torch.ones(members, batch) if config.importance_weights else None
+
+    def _new_multiplier(self) -> LagrangeMultiplier | None:
+        config = self.config
+        if config.dual_stream:
+            return None
+        return LagrangeMultiplier(
+            cost_limit=self.task.cost_limit,
+            initial_value=config.multiplier_init,
+            lr=config.multiplier_lr,
+            lower=0.0,
+            upper=config.multiplier_max,
+        )
 
     # -- schedules -------------------------------------------------------------------
 
-    @property
-    def progress(self) -> float:
-        """p = episodes completed / the task's episode budget, in [0, 1]."""
-        return training_progress(self.episodes_done, self.task.episodes)
+    def progress(self, member: int) -> float:
+        """Member ``member``'s p = episodes completed / the task's episode budget, in [0, 1]."""
+        return training_progress(self.member_states[member].episodes_done, self.task.episodes)
 
-    def curriculum_lam(self, p: float | None = None) -> float:
-        """(4.2g) lambda_t at progress ``p`` (now, by default)."""
+    def curriculum_lam(self, p: float) -> float:
+        """(4.2g) lambda_t at progress ``p``."""
         config = self.config
         return curriculum_lambda(
-            self.progress if p is None else p,
+            p,
             lam_min=config.lam_min,
             lam_max=config.lam_max,
             ramp_start=config.lam_ramp_start,
             ramp_end=config.lam_ramp_end,
         )
 
-    @property
-    def lam(self) -> float:
-        """The safety weight in use: lambda_t (dual stream) or the Lagrange multiplier (no-ds)."""
-        return self.curriculum_lam() if self.multiplier is None else self.multiplier.value
+    def lam(self, member: int) -> float:
+        """Member ``member``'s safety weight: lambda_t (4.2g), or its multiplier in no-ds."""
+        multiplier = self.member_states[member].multiplier
+        if multiplier is not None:
+            return multiplier.value
+        return self.curriculum_lam(self.progress(member))
 
-    # -- the Algorithm protocol ------------------------------------------------
+    # -- the SeedBatchedAlgorithm protocol ---------------------------------------------
 
-    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
-        """An env action: tanh(mean) if ``deterministic``, uniform during warm-up, else pi(.|s)."""
-        # inference_mode, not no_grad: acting never needs autograd's bookkeeping.
-        if deterministic:
-            with torch.inference_mode():
-                unit = self.actor.deterministic(self._obs_tensor(obs))[0].numpy()
-        elif self.env_steps < self.config.warmup_steps:
-            unit = self._rng.uniform(-1.0, 1.0, size=self.act_dim)
-        else:
-            with torch.inference_mode():
-                action = self.actor.sample_action(
-                    self._obs_tensor(obs), generator=self._act_generator
+    def act(self, obs: np.ndarray, active: Sequence[int]) -> np.ndarray:
+        """(K, obs_dim) -> (K, act_dim) env actions: uniform during a member's warm-up
+        (from its rng), else pi(.|s) with its action-noise generator; zeros for the others."""
+        actions = np.zeros((self.members, self.act_dim), dtype=np.float32)
+        learning = []
+        for k in active:
+            state = self.member_states[k]
+            if state.env_steps < self.config.warmup_steps:
+                unit = state.rng.uniform(-1.0, 1.0, size=self.act_dim)
+                actions[k] = self.action_scale.to_env(unit)
+            else:
+                learning.append(k)
+        if learning:
+            obs = np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
+            noise = torch.zeros(self.members, 1, self.act_dim)  # (K, 1, act_dim); others' unused
+            for k in learning:
+                torch.randn(
+                    (1, self.act_dim),
+                    generator=self.member_states[k].streams.act_generator,
+                    out=noise[k],
                 )
-            unit = action[0].numpy()
-        return self.action_scale.to_env(unit)
+            with torch.inference_mode():
+                mean, log_std = self.learner.actor(torch.from_numpy(obs))  # (K, 1, act_dim)
+                units = torch.tanh(mean + log_std.exp() * noise).numpy()
+            for k in learning:
+                actions[k] = self.action_scale.to_env(units[k, 0])
+        return actions
 
-    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
-        """Store the transition in its tier (action in the unit box) and schedule updates.
-
-        In no-ds with ``multiplier_cost="episode"`` each finished episode's
-        cost rate steps the multiplier.
-        """
-        transition = self.action_scale.unit_transition(transition)
-        self.replay.add(transition)
-        self.env_steps += 1
-        self.episodes_done += len(finished_episodes)
-        if self.multiplier is not None and self.config.multiplier_cost == "episode":
+    def observe(
+        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
+    ) -> None:
+        """Store the transition in the member's tier (action in the unit box), step its
+        multiplier (no-ds, ``multiplier_cost="episode"``: each finished episode's cost
+        rate), schedule its updates."""
+        state = self.member_states[member]
+        state.replay.add(self.action_scale.unit_transition(transition))
+        state.env_steps += 1
+        state.episodes_done += len(finished_episodes)
+        if state.multiplier is not None and self.config.multiplier_cost == "episode":
             for record in finished_episodes:
-                self.multiplier.update(record.episode_cost / max(record.length, 1))
-        self._pending_updates += gradient_steps_due(self.env_steps, self.config)
+                state.multiplier.update(record.episode_cost / max(record.length, 1))
+        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
 
-    def update(self) -> dict[str, float]:
-        """Take the gradient steps that are due; their mean diagnostics, or {} if none."""
-        steps, self._pending_updates = self._pending_updates, 0
-        if steps == 0 or len(self.replay) < self.config.batch_size:
-            return {}
-        totals: dict[str, float] = {}
+    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
+        """The gradient steps due, for every active member at once: each member's mean
+        diagnostics over them, {} for the others or when none was due."""
+        results: list[dict[str, float]] = [{} for _ in range(self.members)]
+        pending = {k: self.member_states[k].pending_updates for k in active}
+        for k in active:
+            self.member_states[k].pending_updates = 0
+        steps = lockstep_steps(pending)
+        members = [k for k in active if len(self.member_states[k].replay) >= self.config.batch_size]
+        if steps == 0 or not members:
+            return results
+        if len(members) != len(active):  # cannot happen with tier_capacity >= batch_size
+            raise SuiteError(
+                f"seed-batched members fell out of lockstep: of members {list(active)} only "
+                f"{members} hold a batch; all must learn together"
+            )
+        totals: dict[int, dict[str, float]] = {k: {} for k in members}
         for _ in range(steps):
-            for key, value in self._gradient_step().items():
-                totals[key] = totals.get(key, 0.0) + value
-        return {key: value / steps for key, value in totals.items()}
+            for k, diagnostics in self._gradient_step(members).items():
+                for key, value in diagnostics.items():
+                    totals[k][key] = totals[k].get(key, 0.0) + value
+        for k in members:
+            results[k] = {key: value / steps for key, value in totals[k].items()}
+        return results
+
+    def finish(self, member: int) -> None:
+        """Member ``member``'s training is over: its actor now is its final policy."""
+        state = self.member_states[member]
+        if state.finished:
+            return
+        state.finished = True
+        actor = self.learner.actor.member_actor(member)
+        actor.requires_grad_(False)
+        state.final_actor = actor
+
+    def policy(self, member: int) -> DeterministicActorPolicy:
+        """A finished member's final policy: tanh of its actor's mean, scaled to the box."""
+        actor = self.member_states[member].final_actor
+        if actor is None:
+            raise SuiteError(
+                f"member {member} has not finished; finish it before asking its policy"
+            )
+        return DeterministicActorPolicy(actor, self.action_scale)
 
     # -- learning ----------------------------------------------------------------
 
-    def critic_losses(
-        self,
-        batch: Batch,
-        *,
-        alpha: torch.Tensor | float,
-        lam: float,
-        weights: torch.Tensor | None = None,
-    ) -> CriticLosses:
-        """(4.2a-c), or (4.3-single) in no-ds, on ``batch``; the losses keep their graphs.
-
-        The targets come from the target critics and a' ~ pi(.|s') under
-        no_grad, so L_nav reaches only the navigation stream's parameters and
-        L_safe only the safety stream's.
-        """
-        config = self.config
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(
-                batch.next_obs, generator=self._update_generator
-            )  # (B, act_dim), (B,)
-            reward = (
-                batch.reward
-                if config.dual_stream
-                else penalised_reward(batch.reward, batch.cost, lam)
+    def _draw(self, member: int) -> np.ndarray:
+        """Member ``member``'s tiered mini-batch into its slot of the stacked batch, with its
+        importance weights, then its update noise (a' first, then a~); its tier counts (4,)."""
+        state = self.member_states[member]
+        batch_size = self.config.batch_size
+        replay = state.replay
+        counts, indices = replay.draw_indices(
+            batch_size, state.streams.sample_rng, progress=self.progress(member)
+        )
+        replay.gather_into(
+            counts, indices, {name: array[member] for name, array in self._batch_arrays.items()}
+        )
+        if self.batch_weights is not None:
+            tiers = np.repeat(_TIER_INDEX, counts)  # (B,)
+            self.batch_weights.numpy()[member] = importance_weights(
+                tiers, replay.weights, replay.sizes, replay.importance_exponent
             )
-            next_nav_q1, next_nav_q2 = self.nav_critic_target(batch.next_obs, next_action)
-            nav_target = navigation_target(
-                reward,
-                batch.done,
-                next_nav_q1,
-                next_nav_q2,
-                next_log_prob,
-                gamma=config.gamma,
-                alpha=alpha,
-            )  # (B,)
-        nav_q1, nav_q2 = self.nav_critic(batch.obs, batch.action)  # (B,) each
-        td_error = absolute_td_error(nav_q1, nav_q2, nav_target)  # (B,)
-        q_nav_mean = float(0.5 * (nav_q1.detach().mean() + nav_q2.detach().mean()))
-        if self.safe_critic is None:
-            loss = twin_mse(nav_q1, nav_q2, nav_target, weights)
-            return CriticLosses(loss, loss, None, td_error.numpy(), q_nav_mean, None)
+        generator = state.streams.update_generator
+        torch.randn((batch_size, self.act_dim), generator=generator, out=self.next_noise[member])
+        torch.randn((batch_size, self.act_dim), generator=generator, out=self.noise[member])
+        return counts
 
-        with torch.no_grad():
-            next_safe_q1, next_safe_q2 = self.safe_critic_target(batch.next_obs, next_action)
-            safe_target = safety_target(
-                batch.cost,
-                batch.done,
-                next_safe_q1,
-                next_safe_q2,
-                gamma=config.gamma,
-                aggregation=config.safety_aggregation,
-            )  # (B,)
-        safe_q1, safe_q2 = self.safe_critic(batch.obs, batch.action)  # (B,) each
-        td_error = td_error + absolute_td_error(safe_q1, safe_q2, safe_target)
-        total, nav_loss, safe_loss = dual_stream_critic_loss(
-            nav_q1, nav_q2, nav_target, safe_q1, safe_q2, safe_target, weights
-        )
-        q_safe_mean = float(0.5 * (safe_q1.detach().mean() + safe_q2.detach().mean()))
-        return CriticLosses(total, nav_loss, safe_loss, td_error.numpy(), q_nav_mean, q_safe_mean)
-
-    def policy_loss(
-        self, obs: torch.Tensor, *, alpha: torch.Tensor | float, lam: float
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(4.2d), or SAC's (4.1c) on the single stream in no-ds; returns (loss, log pi (B,))."""
-        action, log_prob = self.actor.sample(obs, generator=self._update_generator)
-        nav_q1, nav_q2 = self.nav_critic(obs, action)  # (B,) each
-        if self.safe_critic is None:
-            return actor_loss(log_prob, nav_q1, nav_q2, alpha), log_prob
-        safe_q1, safe_q2 = self.safe_critic(obs, action)  # (B,) each
-        loss = dual_stream_actor_loss(
-            log_prob,
-            nav_q1,
-            nav_q2,
-            safe_q1,
-            safe_q2,
-            alpha=alpha,
-            lam=lam,
-            aggregation=self.config.safety_aggregation,
-        )
-        return loss, log_prob
-
-    def _gradient_step(self) -> dict[str, float]:
+    def _gradient_step(self, members: list[int]) -> dict[int, dict[str, float]]:
+        """One step for every member: those in ``members`` draw and report; the others'
+        slots recompute their last batch and noise, and that is discarded."""
         config = self.config
-        drawn = self.replay.sample(config.batch_size, self._sample_rng, progress=self.progress)
-        batch = drawn.batch
-        alpha = self.temperature.alpha  # () detached, fixed for this step
-        lam = self.lam  # fixed for this step
-
-        # (4.2a-c) both streams, then u2's EMAs from this batch's TD errors
-        losses = self.critic_losses(batch, alpha=alpha, lam=lam, weights=drawn.weights)
-        optimizer_step(self.critic_optimizer, losses.total)
-        self.replay.update_td_errors(drawn.tiers, losses.td_error)
-
-        # (4.2d) actor, through the updated critics (their weights frozen here)
-        with frozen_parameters(*self._critic_parameters):
-            loss_actor, log_prob = self.policy_loss(batch.obs, alpha=alpha, lam=lam)
-            optimizer_step(self.actor_optimizer, loss_actor)
-
-        # (4.2e) temperature, (4.2f) targets
-        loss_alpha = self.temperature.update(log_prob)
-        for target, online in zip(self._target_parameters, self._critic_parameters, strict=True):
-            soft_update(target, online, config.tau)  # navigation, then safety
-        if self.multiplier is not None and config.multiplier_cost == "batch":
-            self.multiplier.update(float(batch.cost.mean()))
-        self.gradient_updates += 1
-
-        diagnostics = {
-            "lam": float(lam),
-            **self.replay.diagnostics(),
-            "critic_loss": float(losses.total.item()),
-            "nav_critic_loss": float(losses.navigation.item()),
-            "actor_loss": float(loss_actor.item()),
-            "alpha": float(alpha.item()),
-            "entropy": float(-log_prob.detach().mean().item()),
-            "q_nav_mean": losses.q_nav_mean,
-        }
-        if losses.safety is not None:
-            diagnostics["safe_critic_loss"] = float(losses.safety.item())
-            diagnostics["q_safe_mean"] = float(losses.q_safe_mean)
-        if loss_alpha is not None:
-            diagnostics["alpha_loss"] = loss_alpha
-        return diagnostics
-
-    def _critics(self) -> list[TwinQ]:
-        return (
-            [self.nav_critic] if self.safe_critic is None else [self.nav_critic, self.safe_critic]
+        lams = [self.lam(k) for k in range(self.members)]
+        counts = {k: self._draw(k) for k in members}
+        diagnostics, td_error = self.learner.gradient_step(
+            self.batch,
+            lam=torch.tensor(lams, dtype=torch.float32),
+            next_noise=self.next_noise,
+            noise=self.noise,
+            weights=self.batch_weights,
         )
-
-    def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, self.obs_dim))
+        td_errors = td_error.numpy()  # (K, B)
+        for k in members:
+            self.member_states[k].replay.update_td_errors_by_counts(counts[k], td_errors[k])
+        if not config.dual_stream and config.multiplier_cost == "batch":
+            for k in members:  # on member k's (B,) mean cost
+                self.member_states[k].multiplier.update(float(self.batch.cost[k].mean()))
+        names = list(diagnostics)
+        values = torch.stack([diagnostics[name] for name in names]).tolist()  # (keys, K)
+        reports = {}
+        for k in members:
+            state = self.member_states[k]
+            state.gradient_updates += 1
+            report = {"lam": float(lams[k]), **state.replay.diagnostics()}
+            for name in _REPORT_ORDER:
+                if name in diagnostics:
+                    report[name] = values[names.index(name)][k]
+            reports[k] = report
+        return reports
 
     # -- checkpoints -------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training identically, as a deep copy.
+        """Everything needed to continue every member identically, as a deep copy.
 
-        Holds only tensors, plain containers and numbers, so it survives
-        ``torch.save`` / ``torch.load(..., weights_only=True)``.
+        Holds only tensors, plain containers and numbers (``torch.load(...,
+        weights_only=True)`` reads it): the ensembles and their optimisers, and
+        per member its replay, counters, streams, multiplier and final actor;
+        also the stacked batch and noise, which finished members' slots reuse.
         """
-        state = {
-            "actor": self.actor.state_dict(),
-            "nav_critic": self.nav_critic.state_dict(),
-            "nav_critic_target": self.nav_critic_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "temperature": self.temperature.state_dict(),
-            "replay": self.replay.state_dict(),
-            "counters": {
-                "env_steps": self.env_steps,
-                "episodes_done": self.episodes_done,
-                "gradient_updates": self.gradient_updates,
-                "pending_updates": self._pending_updates,
-            },
-            **streams_state(
-                rng=self._rng,
-                sample_rng=self._sample_rng,
-                act_generator=self._act_generator,
-                update_generator=self._update_generator,
-            ),
-        }
-        if self.safe_critic is not None:
-            state["safe_critic"] = self.safe_critic.state_dict()
-            state["safe_critic_target"] = self.safe_critic_target.state_dict()
-        if self.multiplier is not None:
-            state["multiplier"] = self.multiplier.state_dict()
-        return copy.deepcopy(state)
+        learner = self.learner
+        members = []
+        for state in self.member_states:
+            members.append(
+                {
+                    "replay": state.replay.state_dict(),
+                    "counters": {
+                        "env_steps": state.env_steps,
+                        "episodes_done": state.episodes_done,
+                        "gradient_updates": state.gradient_updates,
+                        "pending_updates": state.pending_updates,
+                        "finished": state.finished,
+                    },
+                    **state.streams.state(state.rng),
+                    "multiplier": (
+                        None if state.multiplier is None else state.multiplier.state_dict()
+                    ),
+                    "final_actor": (
+                        None if state.final_actor is None else state.final_actor.state_dict()
+                    ),
+                }
+            )
+        return copy.deepcopy(
+            {
+                "members": members,
+                "actor": learner.actor.state_dict(),
+                "critic": learner.critic.state_dict(),
+                "critic_target": learner.critic_target.state_dict(),
+                "actor_optimizer": learner.actor_optimizer.state_dict(),
+                "critic_optimizer": learner.critic_optimizer.state_dict(),
+                "log_alpha": learner.log_alpha.detach(),
+                "alpha_optimizer": (
+                    None
+                    if learner.alpha_optimizer is None
+                    else learner.alpha_optimizer.state_dict()
+                ),
+                "batch": dict(self._batch_tensors),
+                "next_noise": self.next_noise,
+                "noise": self.noise,
+                "weights": self.batch_weights,
+            }
+        )
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a state from :meth:`state_dict` (same spaces and config)."""
-        self.actor.load_state_dict(state["actor"])
-        self.nav_critic.load_state_dict(state["nav_critic"])
-        self.nav_critic_target.load_state_dict(state["nav_critic_target"])
-        if self.safe_critic is not None:
-            self.safe_critic.load_state_dict(state["safe_critic"])
-            self.safe_critic_target.load_state_dict(state["safe_critic_target"])
-        if self.multiplier is not None:
-            self.multiplier.load_state_dict(state["multiplier"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.temperature.load_state_dict(state["temperature"])
-        self.replay.load_state_dict(state["replay"])
-        counters = state["counters"]
-        self.env_steps = int(counters["env_steps"])
-        self.episodes_done = int(counters["episodes_done"])
-        self.gradient_updates = int(counters["gradient_updates"])
-        self._pending_updates = int(counters["pending_updates"])
-        load_streams_state(
-            state,
-            rng=self._rng,
-            sample_rng=self._sample_rng,
-            act_generator=self._act_generator,
-            update_generator=self._update_generator,
-        )
+        """Restore a state from :meth:`state_dict` (same spaces, config and member count)."""
+        if len(state["members"]) != self.members:
+            raise SuiteError(
+                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
+            )
+        learner = self.learner
+        learner.actor.load_state_dict(state["actor"])
+        learner.critic.load_state_dict(state["critic"])
+        learner.critic_target.load_state_dict(state["critic_target"])
+        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        with torch.no_grad():
+            learner.log_alpha.copy_(state["log_alpha"])
+            for name, tensor in self._batch_tensors.items():
+                tensor.copy_(state["batch"][name])
+            self.next_noise.copy_(state["next_noise"])
+            self.noise.copy_(state["noise"])
+            if self.batch_weights is not None:
+                self.batch_weights.copy_(state["weights"])
+        if learner.alpha_optimizer is not None:
+            learner.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        for k, (member, saved) in enumerate(zip(self.member_states, state["members"])):
+            member.replay.load_state_dict(saved["replay"])
+            counters = saved["counters"]
+            member.env_steps = int(counters["env_steps"])
+            member.episodes_done = int(counters["episodes_done"])
+            member.gradient_updates = int(counters["gradient_updates"])
+            member.pending_updates = int(counters["pending_updates"])
+            member.finished = bool(counters["finished"])
+            member.streams.load_state(saved, member.rng)
+            if member.multiplier is not None:
+                member.multiplier.load_state_dict(saved["multiplier"])
+            member.final_actor = None
+            if saved["final_actor"] is not None:
+                actor = learner.actor.member_actor(k)  # the layout; its weights are loaded next
+                actor.load_state_dict(saved["final_actor"])
+                actor.requires_grad_(False)
+                member.final_actor = actor

@@ -1,223 +1,261 @@
-"""Soft Actor-Critic (SAC), SPEC 4.1: the unconstrained reference. It ignores cost.
+"""Soft Actor-Critic, SPEC 4.1: K seeds at once (one seed is K = 1).
 
-Haarnoja et al. (2018), "Soft Actor-Critic Algorithms and Applications": a
-tanh-squashed Gaussian actor pi, twin critics Q^1, Q^2 with target copies,
-clipped double-Q targets, and an auto-tuned temperature alpha. The labels
-(4.1a)-(4.1e) are ours, under SPEC section 4.1; expectations are batch means
-over a uniform replay mini-batch (s, a, r, s', done), done = terminated (a
-truncated step is bootstrapped through):
+For every member k = 1..K of an ensemble (:mod:`algos.common.ensemble`), with
+its own mini-batch, temperature alpha_k and noise streams; expectations are
+batch means within a member, and the optimised objective is the sum over
+members:
 
-    (4.1a) critic target   a' ~ pi(.|s'),
-                           y = r + gamma * (1 - done) * (min_i Q_targ^i(s', a') - alpha * log pi(a'|s'))
-    (4.1b) critic loss     L_Q = sum_i MSE(Q^i(s, a), y)
-    (4.1c) actor loss      L_pi = E[alpha * log pi(a~|s) - min_i Q^i(s, a~)],
-                           a~ = tanh(mean(s) + std(s) * noise), reparameterised
-    (4.1d) temperature     L_alpha = E[-log_alpha * (log pi(a~|s) + H_target)],  H_target = -|A|
-    (4.1e) target update   theta_targ <- (1 - tau) * theta_targ + tau * theta
+    (4.1a)  y_k        = r_k + gamma (1 - done_k) (min_i Q_targ,k^i(s'_k, a'_k) - alpha_k log pi_k(a'_k|s'_k))
+    (4.1b)  L_Q        = sum_k sum_i MSE(Q_k^i(s_k, a_k), y_k)
+    (4.1c)  L_pi       = sum_k E[alpha_k log pi_k(a~_k|s_k) - min_i Q_k^i(s_k, a~_k)]
+    (4.1d)  L_alpha    = sum_k E[-log_alpha_k (log pi_k(a~_k|s_k) + H_target)]
+    (4.1e)  theta_targ,k <- (1 - tau) theta_targ,k + tau theta_k
 
-One gradient step does (4.1a-b) on the critics, then (4.1c) on the actor
-against the updated critics, then (4.1d), then (4.1e). Steps start after the
-warm-up (uniform random actions) and come every ``update_every`` env steps.
+Member k's parameters enter only its own term and Adam is elementwise, so a
+member's run does not depend on which or how many other seeds share its batch
+(tested bit for bit). The order within a step: critics, then the actor through
+the updated critics, then alpha, then the targets.
 
-The loss functions are module-level and pure so that DS-AHP-SAC (SPEC 4.2)
-and SAC-Lagrangian (SPEC 4.3) can import them: a cost critic's target is
-``bellman_target(cost, done, torch.minimum(q1, q2), gamma=gamma)`` (no
-entropy term), and a penalised actor loss is ``actor_loss(...) + lam *
-penalty.mean()``, since the expectation is linear.
+:class:`SACLearner` holds the networks, optimisers and the gradient step;
+:class:`SAC` puts acting, per-member replay and the update schedule on top of
+it as a :class:`suite.types.SeedBatchedAlgorithm`, which
+:func:`suite.batched.train_seed_batched` trains.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
-from torch.nn import functional as F
 
-from algos.common.buffers import DEFAULT_CAPACITY, ReplayBuffer
+from algos.common.buffers import Batch, ReplayBuffer
+from algos.common.ensemble import (
+    BatchedQEnsemble,
+    BatchedSquashedGaussianActor,
+    build_members,
+    member_adam,
+    polyak_update_,
+)
 from algos.common.networks import (
-    LOG_STD_MAX,
-    LOG_STD_MIN,
     ActionScale,
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
     gradient_steps_due,
-    optimizer_step,
-    parameter_list,
-    soft_update,
     target_copy,
 )
-from algos.common.seeding import (
-    derive_seed,
-    load_streams_state,
-    streams_state,
-    torch_generator,
-    torch_seeded,
+from algos.common.sac_family import (
+    DeterministicActorPolicy,
+    MemberBatch,
+    MemberStreams,
+    SACConfig,
+    actor_loss,
+    lockstep_steps,
+    member_streams,
+    soft_critic_target,
+    temperature_gradient,
+    temperature_loss,
+    twin_critic_loss,
 )
 from suite.errors import SuiteError
 from suite.types import EpisodeRecord, TaskSpec, Transition
 
+__all__ = ["SAC", "SACConfig", "SACLearner"]
+
 # ---------------------------------------------------------------------------
-# Loss maths (pure functions on tensors; shapes: B = batch size)
+# The learner
 # ---------------------------------------------------------------------------
 
 
-def bellman_target(
-    reward: torch.Tensor, done: torch.Tensor, next_value: torch.Tensor, *, gamma: float
-) -> torch.Tensor:
-    """y = reward + gamma * (1 - done) * next_value, all (B,).
+class SACLearner:
+    """K SAC learners (SPEC 4.1) as one ensemble: networks, optimisers, the gradient step.
 
-    ``done`` must be the terminated flag only: a truncated step bootstraps.
-    """
-    return reward + gamma * (1.0 - done) * next_value
-
-
-def soft_critic_target(
-    reward: torch.Tensor,
-    done: torch.Tensor,
-    next_q1: torch.Tensor,
-    next_q2: torch.Tensor,
-    next_log_prob: torch.Tensor,
-    *,
-    gamma: float,
-    alpha: float | torch.Tensor,
-) -> torch.Tensor:
-    """(4.1a) the clipped double-Q soft target y, (B,).
-
-    ``next_q1``/``next_q2`` are the target critics at (s', a') with a' ~ pi(.|s'),
-    ``next_log_prob`` is log pi(a'|s'); all (B,). Call it under ``torch.no_grad()``.
-    """
-    next_value = torch.minimum(next_q1, next_q2) - alpha * next_log_prob  # (B,)
-    return bellman_target(reward, done, next_value, gamma=gamma)
-
-
-def critic_loss(q1: torch.Tensor, q2: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """(4.1b) MSE(Q^1, y) + MSE(Q^2, y); ``q1``, ``q2``, ``target`` (B,), ``target`` detached."""
-    return F.mse_loss(q1, target) + F.mse_loss(q2, target)
-
-
-def actor_loss(
-    log_prob: torch.Tensor,
-    q1: torch.Tensor,
-    q2: torch.Tensor,
-    alpha: float | torch.Tensor,
-) -> torch.Tensor:
-    """(4.1c) E[alpha * log pi(a~|s) - min_i Q^i(s, a~)] for reparameterised a~; inputs (B,)."""
-    return (alpha * log_prob - torch.minimum(q1, q2)).mean()
-
-
-def temperature_loss(
-    log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float
-) -> torch.Tensor:
-    """(4.1d) E[-log_alpha * (log pi + H_target)]; ``log_prob`` (B,) detached.
-
-    Its gradient in log_alpha is -(E[log pi] + H_target) = entropy - H_target:
-    descent lowers alpha when the policy's entropy is above the target and
-    raises it when below.
-    """
-    return -(log_alpha * (log_prob + target_entropy)).mean()
-
-
-class Temperature:
-    """The entropy temperature alpha = exp(log_alpha), tuned by (4.1d) or held fixed.
-
-    Shared by the SAC family (SAC, DS-AHP-SAC, SAC-Lagrangian).
+    Member k's actor, then its twin Q, are initialised under ``torch_seeded`` from
+    ``network_seeds[k]``; it draws its update noise from ``update_generators[k]``.
     """
 
     def __init__(
-        self, *, initial_alpha: float, target_entropy: float, lr: float, autotune: bool
+        self,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        config: SACConfig,
+        network_seeds: Sequence[int],
+        update_generators: Sequence[torch.Generator],
     ) -> None:
-        # log(0) = -inf gives alpha = 0 exactly (allowed only when fixed).
-        log_alpha = math.log(initial_alpha) if initial_alpha > 0 else -math.inf
-        self.log_alpha = torch.tensor(log_alpha, dtype=torch.float32, requires_grad=autotune)
-        self.target_entropy = float(target_entropy)
-        self.autotune = bool(autotune)
-        self.optimizer = torch.optim.Adam([self.log_alpha], lr=lr) if autotune else None
+        if len(network_seeds) != len(update_generators) or not network_seeds:
+            raise SuiteError(
+                "a batched learner needs one network seed and one generator per member"
+            )
+        self.config = config
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.members = len(network_seeds)
+        self.update_generators = list(update_generators)
+
+        def build() -> tuple[SquashedGaussianActor, TwinQ]:
+            # The construction order: the actor, then the twin Q.
+            actor = SquashedGaussianActor(
+                obs_dim,
+                act_dim,
+                config.actor_hidden,
+                config.activation,
+                config.log_std_min,
+                config.log_std_max,
+            )
+            return actor, TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)
+
+        unbatched = build_members(network_seeds, build)
+        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in unbatched])
+        self.critic = BatchedQEnsemble.from_twin_qs(
+            [[critic] for _, critic in unbatched],
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            activation=config.activation,
+        )
+        self.critic_target = target_copy(self.critic)
+        self._critic_parameters = list(self.critic.parameters())
+        self._target_parameters = list(self.critic_target.parameters())
+        # One Adam per network over the stacked tensors is K independent Adams
+        # (elementwise; member_adam keeps a member's rounding independent of K).
+        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
+
+        # alpha_k = exp(log_alpha[k]); Adam over the (K,) tensor is K scalar Adams.
+        initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
+        self.log_alpha = torch.full(
+            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
+        )
+        self.alpha_optimizer = (
+            member_adam([self.log_alpha], lr=config.alpha_lr)
+            if config.autotune_alpha
+            else None
+        )
+        self.target_entropy = (
+            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
+        )
+        self.gradient_updates = 0
+
+    @classmethod
+    def from_rngs(
+        cls, *, obs_dim: int, act_dim: int, config: SACConfig, rngs: Sequence[np.random.Generator]
+    ) -> tuple[SACLearner, list[MemberStreams]]:
+        """A learner whose member k is built from ``rngs[k]``, and the members' streams."""
+        streams = [member_streams(rng) for rng in rngs]
+        learner = cls(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            config=config,
+            network_seeds=[stream.network_seed for stream in streams],
+            update_generators=[stream.update_generator for stream in streams],
+        )
+        return learner, streams
 
     @property
     def alpha(self) -> torch.Tensor:
-        """alpha as a detached scalar tensor."""
+        """alpha per member, detached, (K,)."""
         return self.log_alpha.detach().exp()
 
-    def update(self, log_prob: torch.Tensor) -> float | None:
-        """One step of (4.1d) on a batch of log pi (B,); returns the loss, or None if fixed."""
-        if self.optimizer is None:
-            return None
-        loss = temperature_loss(self.log_alpha, log_prob.detach(), self.target_entropy)
-        optimizer_step(self.optimizer, loss)
-        return float(loss.item())
+    def gradient_step(self, batch: MemberBatch) -> dict[str, torch.Tensor]:
+        """One SAC gradient step for every member; diagnostics are detached (K,) tensors.
 
-    def state_dict(self) -> dict[str, Any]:
-        optimizer = None if self.optimizer is None else self.optimizer.state_dict()
-        return copy.deepcopy({"log_alpha": self.log_alpha.detach(), "optimizer": optimizer})
+        Gradients are zeroed in place (``set_to_none=False``): the buffers are
+        reused from step to step instead of reallocated.
+        """
+        config = self.config
+        alpha = self.alpha  # (K,) fixed for this step
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+        # (4.1a-b) critics
         with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])
-        if self.optimizer is not None:
-            self.optimizer.load_state_dict(state["optimizer"])
+            next_action, next_log_prob = self.actor.sample(
+                batch.next_obs, generators=self.update_generators
+            )  # (K, B, act_dim), (K, B)
+            next_q = self.critic_target(batch.next_obs, next_action)  # (K, 2, B)
+            target = soft_critic_target(
+                batch.reward,
+                batch.done,
+                next_q[:, 0],
+                next_q[:, 1],
+                next_log_prob,
+                gamma=config.gamma,
+                alpha=alpha[:, None],
+            )  # (K, B)
+        q = self.critic(batch.obs, batch.action)  # (K, 2, B)
+        loss_critic = twin_critic_loss(q, target)  # (K,)
+        self.critic_optimizer.zero_grad(set_to_none=False)
+        loss_critic.sum().backward()
+        self.critic_optimizer.step()
+
+        # (4.1c) actor, through the updated critics (their weights frozen here)
+        with frozen_parameters(self.critic):
+            action, log_prob = self.actor.sample(batch.obs, generators=self.update_generators)
+            q_pi = self.critic(batch.obs, action)  # (K, 2, B)
+            min_q_pi = torch.minimum(q_pi[:, 0], q_pi[:, 1])  # (K, B)
+            loss_actor = actor_loss(log_prob, min_q_pi, alpha[:, None])  # (K,)
+            self.actor_optimizer.zero_grad(set_to_none=False)
+            loss_actor.sum().backward()
+            self.actor_optimizer.step()
+
+        # (4.1d) temperature, by its closed-form gradient; (4.1e) targets
+        log_prob = log_prob.detach()  # (K, B)
+        diagnostics = {}
+        if self.alpha_optimizer is not None:
+            diagnostics["alpha_loss"] = temperature_loss(
+                self.log_alpha.detach(), log_prob, self.target_entropy
+            )  # (K,) before the step
+            self.log_alpha.grad = temperature_gradient(log_prob, self.target_entropy)
+            self.alpha_optimizer.step()
+        polyak_update_(self._target_parameters, self._critic_parameters, config.tau)
+        self.gradient_updates += 1
+
+        diagnostics.update(
+            critic_loss=loss_critic.detach(),
+            actor_loss=loss_actor.detach(),
+            alpha=alpha,
+            entropy=-log_prob.mean(dim=-1),
+            q_mean=q.detach().mean(dim=(1, 2)),
+        )
+        return diagnostics
 
 
 # ---------------------------------------------------------------------------
-# The algorithm
+# The seed-batched algorithm (suite.types.SeedBatchedAlgorithm)
 # ---------------------------------------------------------------------------
 
+# SAC's diagnostics, in the order update() reports them.
+SAC_DIAGNOSTICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "alpha_loss")
 
-@dataclass(frozen=True)
-class SACConfig:
-    """SAC settings; the defaults are SPEC 4's shared defaults unless marked [ours]."""
 
-    actor_hidden: tuple[int, ...] = (128, 128)  # actor MLP widths
-    critic_hidden: tuple[int, ...] = (64, 64)  # each Q network's MLP widths
-    activation: str = "relu"  # hidden activation of every MLP [ours]
-    actor_lr: float = 3e-4  # Adam learning rate of the actor
-    critic_lr: float = 3e-4  # Adam learning rate of the twin critics
-    alpha_lr: float = 3e-4  # Adam learning rate of log_alpha
-    gamma: float = 0.99  # discount
-    tau: float = 0.005  # polyak rate of the target critics (4.1e)
-    batch_size: int = 256  # mini-batch size
-    warmup_steps: int = 1000  # env steps of uniform random actions; learning starts after them
-    update_every: int = 4  # env steps between gradient updates after the warm-up
-    gradient_steps: int = 1  # gradient steps each time an update is due [ours]
-    autotune_alpha: bool = True  # tune alpha by (4.1d); False holds it at initial_alpha
-    initial_alpha: float = 1.0  # alpha at the start [ours, as Stable-Baselines3]
-    target_entropy: float | None = None  # H_target; None means -|A|
-    log_std_min: float = LOG_STD_MIN  # clamp of the actor's log-std [ours]
-    log_std_max: float = LOG_STD_MAX
-    buffer_capacity: int = DEFAULT_CAPACITY  # replay capacity (FIFO)
+@dataclass
+class _SACMember:
+    """What one member holds besides its networks: streams, replay, counters."""
 
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("batch_size", "update_every", "gradient_steps", "buffer_capacity"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
-        if self.buffer_capacity < self.batch_size:
-            raise ValueError(
-                f"buffer_capacity {self.buffer_capacity} is below batch_size {self.batch_size}"
-            )
-        if self.initial_alpha < 0 or (self.autotune_alpha and self.initial_alpha == 0):
-            raise ValueError(
-                f"initial_alpha must be > 0 (>= 0 with autotune_alpha=False), got {self.initial_alpha}"
-            )
-        if any(width < 1 for width in (*self.actor_hidden, *self.critic_hidden)):
-            raise ValueError("hidden widths must be positive")
+    rng: np.random.Generator
+    streams: MemberStreams
+    buffer: ReplayBuffer
+    env_steps: int = 0
+    episodes_done: int = 0
+    pending_updates: int = 0
+    finished: bool = False
+    final_actor: SquashedGaussianActor | None = None
+    last_batch: Batch | None = None
 
 
 class SAC:
-    """Soft Actor-Critic (SPEC 4.1), driven by :func:`suite.rollout.train`."""
+    """K seeds of SAC (SPEC 4.1) in lockstep: :class:`SACLearner` plus, per member,
+    acting, replay and the update schedule.
+
+    Member k draws its streams from ``rngs[k]`` (:func:`member_streams`), takes its
+    warm-up actions from it, its action noise from its own generator, and samples
+    its own :class:`ReplayBuffer` with its own stream; the update schedule
+    (:func:`gradient_steps_due`) is counted per member.
+    """
 
     Config = SACConfig
 
@@ -228,7 +266,7 @@ class SAC:
         action_space: gym.Space,
         task: TaskSpec,
         config: SACConfig,
-        rng: np.random.Generator,
+        rngs: Sequence[np.random.Generator],
     ) -> None:
         if not isinstance(observation_space, gym.spaces.Box):
             raise SuiteError(f"SAC needs a Box observation space, got {observation_space!r}")
@@ -237,188 +275,175 @@ class SAC:
         self.action_scale = ActionScale.from_space(action_space)
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = self.action_scale.act_dim
-
-        # Every random stream fans out from ``rng``: warm-up actions use it
-        # directly; networks, action noise, update noise and replay sampling
-        # get seeds drawn from it here, once.
-        self._rng = rng
-        network_seed = derive_seed(rng)
-        self._act_generator = torch_generator(derive_seed(rng))
-        self._update_generator = torch_generator(derive_seed(rng))
-        self._sample_rng = np.random.default_rng(derive_seed(rng))
-
-        with torch_seeded(network_seed):
-            self.actor = SquashedGaussianActor(
-                self.obs_dim,
-                self.act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_min,
-                config.log_std_max,
-            )
-            self.critic = TwinQ(self.obs_dim, self.act_dim, config.critic_hidden, config.activation)
-        self.critic_target = target_copy(self.critic)
-        # Listed once for every gradient step's freeze and polyak update (see
-        # networks.Parameters); load_state_dict copies into these same tensors.
-        self._critic_parameters = parameter_list(self.critic)
-        self._critic_target_parameters = parameter_list(self.critic_target)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
-        target_entropy = (
-            -float(self.act_dim) if config.target_entropy is None else config.target_entropy
+        rngs = list(rngs)
+        self.learner, streams = SACLearner.from_rngs(
+            obs_dim=self.obs_dim, act_dim=self.act_dim, config=config, rngs=rngs
         )
-        self.temperature = Temperature(
-            initial_alpha=config.initial_alpha,
-            target_entropy=target_entropy,
-            lr=config.alpha_lr,
-            autotune=config.autotune_alpha,
-        )
-        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity)
+        self.members = len(rngs)
+        self._members = [
+            _SACMember(rng, member_streams, self._new_buffer())
+            for rng, member_streams in zip(rngs, streams)
+        ]
 
-        self.env_steps = 0  # transitions observed
-        self.episodes_done = 0  # finished episodes observed
-        self.gradient_updates = 0  # gradient steps taken
-        self._pending_updates = 0  # gradient steps due at the next update()
+    def _new_buffer(self) -> ReplayBuffer:
+        return ReplayBuffer(self.obs_dim, self.act_dim, self.config.buffer_capacity)
 
-    # -- the Algorithm protocol ------------------------------------------------
+    # -- the SeedBatchedAlgorithm protocol ---------------------------------------
 
-    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
-        """An env action: tanh(mean) if ``deterministic``, uniform during warm-up, else pi(.|s)."""
-        # inference_mode, not no_grad: acting never needs autograd's bookkeeping.
-        if deterministic:
-            with torch.inference_mode():
-                unit = self.actor.deterministic(self._obs_tensor(obs))[0].numpy()
-        elif self.env_steps < self.config.warmup_steps:
-            unit = self._rng.uniform(-1.0, 1.0, size=self.act_dim)
-        else:
-            with torch.inference_mode():
-                action = self.actor.sample_action(
-                    self._obs_tensor(obs), generator=self._act_generator
+    def act(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
+        """Uniform during a member's warm-up (from its rng), else pi(.|s) with its noise."""
+        units = np.zeros((self.members, self.act_dim))
+        learning = [k for k in active if self._members[k].env_steps >= self.config.warmup_steps]
+        for k in active:
+            if self._members[k].env_steps < self.config.warmup_steps:
+                units[k] = self._members[k].rng.uniform(-1.0, 1.0, size=self.act_dim)
+        if learning:
+            # Each member's noise: randn((1, act_dim)) from its action generator.
+            noise = torch.zeros(self.members, 1, self.act_dim)  # the others' rows: unused
+            for k in learning:
+                noise[k] = torch.randn(
+                    (1, self.act_dim), generator=self._members[k].streams.act_generator
                 )
-            unit = action[0].numpy()
-        return self.action_scale.to_env(unit)
+            obs_tensor = torch.as_tensor(
+                np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
+            )
+            with torch.inference_mode():
+                action, _ = self.learner.actor.sample_with_noise(obs_tensor, noise)
+            sampled = action[:, 0].numpy()
+            for k in learning:
+                units[k] = sampled[k]
+        return np.stack([self.action_scale.to_env(unit) for unit in units])
 
-    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
-        """Store the transition (action in the unit box) and schedule updates."""
+    def observe(
+        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
+    ) -> None:
+        """Store the transition (action in the unit box), count, schedule updates."""
+        state = self._members[member]
         transition = self.action_scale.unit_transition(transition)
-        self.buffer.add(transition)
-        self.env_steps += 1
-        self.episodes_done += len(finished_episodes)
-        self._pending_updates += gradient_steps_due(self.env_steps, self.config)
+        state.buffer.add(transition)
+        state.env_steps += 1
+        state.episodes_done += len(finished_episodes)
+        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
 
-    def update(self) -> dict[str, float]:
-        """Take the gradient steps that are due; their mean diagnostics, or {} if none."""
-        steps, self._pending_updates = self._pending_updates, 0
-        if steps == 0 or len(self.buffer) < self.config.batch_size:
-            return {}
-        totals: dict[str, float] = {}
+    def update(self, active: list[int]) -> list[dict[str, float]]:
+        """The gradient steps due, for every active member at once."""
+        reports: list[dict[str, float]] = [{} for _ in range(self.members)]
+        pending = {k: self._members[k].pending_updates for k in active}
+        for k in active:
+            self._members[k].pending_updates = 0
+        steps = lockstep_steps(pending)
+        if steps == 0 or len(self._members[active[0]].buffer) < self.config.batch_size:
+            return reports
+        totals: dict[int, dict[str, float]] = {k: {} for k in active}
         for _ in range(steps):
-            for key, value in self._gradient_step().items():
-                totals[key] = totals.get(key, 0.0) + value
-        return {key: value / steps for key, value in totals.items()}
+            diagnostics = self.learner.gradient_step(self._member_batch())
+            values = {key: diagnostics[key].tolist() for key in SAC_DIAGNOSTICS if key in diagnostics}
+            for k in active:
+                for key, per_member in values.items():
+                    totals[k][key] = totals[k].get(key, 0.0) + per_member[k]
+        for k in active:
+            reports[k] = {key: value / steps for key, value in totals[k].items()}
+        return reports
 
-    # -- learning ----------------------------------------------------------------
+    def finish(self, member: int) -> None:
+        state = self._members[member]
+        state.finished = True
+        state.final_actor = self.learner.actor.member_actor(member)
 
-    def _gradient_step(self) -> dict[str, float]:
-        config = self.config
-        batch = self.buffer.sample(config.batch_size, self._sample_rng)
-        alpha = self.temperature.alpha  # () detached, fixed for this step
+    def policy(self, member: int) -> DeterministicActorPolicy:
+        final_actor = self._members[member].final_actor
+        if final_actor is None:
+            raise SuiteError(f"member {member} has not finished; it has no final policy yet")
+        return DeterministicActorPolicy(final_actor, self.action_scale)
 
-        # (4.1a-b) critics
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(
-                batch.next_obs, generator=self._update_generator
-            )  # (B, act_dim), (B,)
-            next_q1, next_q2 = self.critic_target(batch.next_obs, next_action)  # (B,) each
-            target = soft_critic_target(
-                batch.reward,
-                batch.done,
-                next_q1,
-                next_q2,
-                next_log_prob,
-                gamma=config.gamma,
-                alpha=alpha,
-            )  # (B,)
-        q1, q2 = self.critic(batch.obs, batch.action)  # (B,) each
-        loss_critic = critic_loss(q1, q2, target)
-        optimizer_step(self.critic_optimizer, loss_critic)
-
-        # (4.1c) actor, through the updated critics (their weights frozen here)
-        with frozen_parameters(self._critic_parameters):
-            action, log_prob = self.actor.sample(batch.obs, generator=self._update_generator)
-            q1_pi, q2_pi = self.critic(batch.obs, action)  # (B,) each
-            loss_actor = actor_loss(log_prob, q1_pi, q2_pi, alpha)
-            optimizer_step(self.actor_optimizer, loss_actor)
-
-        # (4.1d) temperature, (4.1e) targets
-        loss_alpha = self.temperature.update(log_prob)
-        soft_update(self._critic_target_parameters, self._critic_parameters, config.tau)
-        self.gradient_updates += 1
-
-        diagnostics = {
-            "critic_loss": float(loss_critic.item()),
-            "actor_loss": float(loss_actor.item()),
-            "alpha": float(alpha.item()),
-            "entropy": float(-log_prob.detach().mean().item()),
-            "q_mean": float(0.5 * (q1.detach().mean() + q2.detach().mean()).item()),
-        }
-        if loss_alpha is not None:
-            diagnostics["alpha_loss"] = loss_alpha
-        return diagnostics
-
-    def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, self.obs_dim))
+    def _member_batch(self) -> MemberBatch:
+        """One mini-batch per member: an unfinished member samples its own buffer with its own
+        stream; a finished member's slot gets its last batch again, or, if it
+        never learned, one drawn from its buffer without touching its streams (discarded)."""
+        batches = []
+        for state in self._members:
+            if not state.finished:
+                state.last_batch = state.buffer.sample(
+                    self.config.batch_size, state.streams.sample_rng
+                )
+            elif state.last_batch is None:
+                state.last_batch = state.buffer.sample(
+                    self.config.batch_size, np.random.default_rng(0)
+                )
+            batches.append(state.last_batch)
+        return MemberBatch.stack(batches)
 
     # -- checkpoints -------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training identically, as a deep copy.
+        """Everything needed to continue every member identically, as a deep copy.
 
-        Holds only tensors, plain containers and numbers, so it survives
-        ``torch.save`` / ``torch.load(..., weights_only=True)``.
+        A finished member's slot goes on computing on a repeated batch after it
+        finishes; that batch is not saved (its results are discarded either way).
         """
+        learner = self.learner
+        members = []
+        for state in self._members:
+            members.append(
+                {
+                    "buffer": state.buffer.state_dict(),
+                    "counters": {
+                        "env_steps": state.env_steps,
+                        "episodes_done": state.episodes_done,
+                        "pending_updates": state.pending_updates,
+                        "finished": state.finished,
+                    },
+                    "final_actor": (
+                        None if state.final_actor is None else state.final_actor.state_dict()
+                    ),
+                    **state.streams.state(state.rng),
+                }
+            )
         return copy.deepcopy(
             {
-                "actor": self.actor.state_dict(),
-                "critic": self.critic.state_dict(),
-                "critic_target": self.critic_target.state_dict(),
-                "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict(),
-                "temperature": self.temperature.state_dict(),
-                "buffer": self.buffer.state_dict(),
-                "counters": {
-                    "env_steps": self.env_steps,
-                    "episodes_done": self.episodes_done,
-                    "gradient_updates": self.gradient_updates,
-                    "pending_updates": self._pending_updates,
-                },
-                **streams_state(
-                    rng=self._rng,
-                    sample_rng=self._sample_rng,
-                    act_generator=self._act_generator,
-                    update_generator=self._update_generator,
+                "actor": learner.actor.state_dict(),
+                "critic": learner.critic.state_dict(),
+                "critic_target": learner.critic_target.state_dict(),
+                "actor_optimizer": learner.actor_optimizer.state_dict(),
+                "critic_optimizer": learner.critic_optimizer.state_dict(),
+                "log_alpha": learner.log_alpha.detach(),
+                "alpha_optimizer": (
+                    None
+                    if learner.alpha_optimizer is None
+                    else learner.alpha_optimizer.state_dict()
                 ),
+                "gradient_updates": learner.gradient_updates,
+                "members": members,
             }
         )
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a state from :meth:`state_dict` (same spaces and config)."""
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.critic_target.load_state_dict(state["critic_target"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.temperature.load_state_dict(state["temperature"])
-        self.buffer.load_state_dict(state["buffer"])
-        counters = state["counters"]
-        self.env_steps = int(counters["env_steps"])
-        self.episodes_done = int(counters["episodes_done"])
-        self.gradient_updates = int(counters["gradient_updates"])
-        self._pending_updates = int(counters["pending_updates"])
-        load_streams_state(
-            state,
-            rng=self._rng,
-            sample_rng=self._sample_rng,
-            act_generator=self._act_generator,
-            update_generator=self._update_generator,
-        )
+        """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
+        if len(state["members"]) != self.members:
+            raise SuiteError(
+                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
+            )
+        learner = self.learner
+        learner.actor.load_state_dict(state["actor"])
+        learner.critic.load_state_dict(state["critic"])
+        learner.critic_target.load_state_dict(state["critic_target"])
+        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        with torch.no_grad():
+            learner.log_alpha.copy_(state["log_alpha"])
+        if learner.alpha_optimizer is not None:
+            learner.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        learner.gradient_updates = int(state["gradient_updates"])
+        for member, saved in zip(self._members, state["members"]):
+            member.buffer.load_state_dict(saved["buffer"])
+            counters = saved["counters"]
+            member.env_steps = int(counters["env_steps"])
+            member.episodes_done = int(counters["episodes_done"])
+            member.pending_updates = int(counters["pending_updates"])
+            member.finished = bool(counters["finished"])
+            member.last_batch = None
+            member.final_actor = None
+            if saved["final_actor"] is not None:
+                member.final_actor = self.learner.actor.member_actor(0)
+                member.final_actor.load_state_dict(saved["final_actor"])
+            member.streams.load_state(saved, member.rng)

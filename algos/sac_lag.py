@@ -1,64 +1,85 @@
-"""SAC-Lagrangian, SPEC 4.3: SAC under a cost constraint, with a Lagrange multiplier.
+"""SAC-Lagrangian, SPEC 4.3: SAC under a cost constraint, K seeds at once (one seed is K = 1).
 
 The constrained MDP of SPEC 1, max_pi J_r(pi) subject to J_c(pi) <= d, as the
-saddle point max_pi min_{lam >= 0} J_r(pi) - lam (J_c(pi) - d): SAC (SPEC 4.1,
-:mod:`algos.sac`) on the policy side and projected gradient ascent on lam.
-Two forms, chosen by ``critic`` (both on the leaderboard):
+saddle point max_pi min_{lam >= 0} J_r(pi) - lam (J_c(pi) - d): SAC (SPEC 4.1)
+on the policy side and projected gradient ascent on lam. For every member
+k = 1..K of an ensemble (:mod:`algos.common.ensemble`), with its own
+mini-batch, temperature alpha_k, multiplier lam_k and noise streams;
+expectations are batch means within a member, done = terminated (a truncated
+step is bootstrapped through, by every critic), a' ~ pi_k(.|s'), a~ ~ pi_k(.|s)
+reparameterised, and the optimised objective is the sum over members. Two
+forms, chosen by ``critic`` (both on the leaderboard); the labels
+(4.3a)-(4.3g) are ours, under SPEC section 4.3.
 
 ``sac-lag``, ``critic="separate-cost-critic"`` (the common form, with a cost
-critic of its own as in OmniSafe's SACLag, here a twin like the reward's): a twin
-reward critic Q_r^1, Q_r^2 and a twin cost critic Q_c^1, Q_c^2, each pair with
-its own target copy. The labels (4.3a)-(4.3g) are ours, under SPEC section 4.3;
-done = terminated (a truncated step is bootstrapped through, by both critics),
-expectations are batch means over a uniform replay mini-batch, a' ~ pi(.|s'),
-a~ ~ pi(.|s) reparameterised:
+critic of its own as in OmniSafe's SACLag, here a twin like the reward's):
 
-    (4.3a) reward target   y_r = r + gamma (1 - done) (min_i Q_r_targ^i(s', a') - alpha log pi(a'|s'))
-    (4.3b) cost target     y_c = c + gamma (1 - done) agg_i Q_c_targ^i(s', a')          (no entropy term)
-    (4.3c) critic losses   L_r = sum_i MSE(Q_r^i, y_r),  L_c = sum_i MSE(Q_c^i, y_c)
-    (4.3d) actor loss      L_pi = E[alpha log pi(a~|s) - min_i Q_r^i(s, a~) + lam agg_i Q_c^i(s, a~)]
-    (4.3e) temperature     (4.1d), H_target = -|A|; targets polyak, tau, each pair separately (4.1e)
+    (4.3a) y_r,k = r_k + gamma (1 - done_k) (min_i Q_r_targ,k^i(s', a') - alpha_k log pi_k(a'|s'))
+    (4.3b) y_c,k = c_k + gamma (1 - done_k) agg_i Q_c_targ,k^i(s', a')           (no entropy term)
+    (4.3c) L_Q   = sum_k [sum_i MSE(Q_r,k^i, y_r,k) + sum_i MSE(Q_c,k^i, y_c,k)]
+    (4.3d) L_pi  = sum_k E[alpha_k log pi_k(a~|s) - min_i Q_r,k^i(s, a~) + lam_k agg_i Q_c,k^i(s, a~)]
+    (4.3e) alpha_k by (4.1d), H_target = -|A|; targets polyak, tau (4.1e)
 
 ``sac-lag-single``, ``critic="penalised-reward"`` (the study's form): one twin
-critic on the penalised reward, and SAC's actor loss on it:
+critic per member on the penalised reward, and SAC's actor loss on it:
 
-    (4.3f) penalised target y = (r - lam c) + gamma (1 - done) (min_i Q_targ^i(s', a') - alpha log pi(a'|s'))
-           critic loss      L_Q = sum_i MSE(Q^i, y);  actor loss (4.1c) on Q
+    (4.3f) y_k = (r_k - lam_k c_k) + gamma (1 - done_k) (min_i Q_targ,k^i(s', a') - alpha_k log pi_k(a'|s'))
+           L_Q = sum_k sum_i MSE(Q_k^i, y_k);  L_pi: (4.1c) per member
 
-The multiplier, the same in both forms (:mod:`algos.common.lagrange`):
+The multiplier, the same in both forms (:mod:`algos.common.lagrange`), one per
+member, from member k's data only:
 
-    (4.3g) lam <- clip(lam + lr (J_c - d), 0, lam_max),  lr = 0.01, lam_max = 1.5,
+    (4.3g) lam_k <- clip(lam_k + lr (J_c,k - d), 0, lam_max),  lr = 0.01, lam_max = 1.5,
            d = ``task.cost_limit`` = 0.30 per step
 
 **[ours]** J_c, the "average cost", is the cost rate of each finished episode
 (its cost / its length, the unit of the per-step limit d): one multiplier step
 per finished episode (``multiplier_cost="episode"``); ``"batch"`` steps it
-after every gradient step on the mini-batch's mean cost instead. This is the
-rule and these are the settings of DS-AHP-SAC's ``no-ds`` ablation (SPEC 4.2:
-"the critic, multiplier and settings of sac-lag-single"), and the shared
-pieces are imported from :mod:`algos.ds_ahp_sac` rather than written twice
-(``penalised_reward``, the cost target (4.3b) = (4.2b), the actor loss (4.3d) =
-(4.2d) with lam in place of lambda_t). A gradient step uses the multiplier's
-value at its start, for the critic target and the actor alike.
+after every gradient step on the mean cost of the member's mini-batch
+instead. These are the rule and the settings of DS-AHP-SAC's ``no-ds``
+ablation (SPEC 4.2: "the critic, multiplier and settings of sac-lag-single").
+A gradient step uses each lam_k at its start, for the critic target and the
+actor alike.
 
-agg is ``cost_aggregation``, for (4.3b) and (4.3d) alike, so the actor is scored
-by the statistic its critic was trained to estimate. **[ours]** The default
-is "max": the actor *minimises* lam Q_c, so errors in Q_c are exploited
-downwards (the mirror image of the over-estimation that clipped double-Q's
-min corrects in Q_r), and the max of the twin is the pessimistic, safe-side
-estimate. "min" is the study's choice for its safety stream (SPEC 4.2; the
-``cost-min`` variant of ``sac-lag``) and "mean" sits between.
+agg is ``cost_aggregation``, for (4.3b) and (4.3d) alike, so the actor is
+scored by the statistic its critic was trained to estimate. **[ours]** The
+default is "max": the actor *minimises* lam Q_c, so errors in Q_c are
+exploited downwards (the mirror image of the over-estimation that clipped
+double-Q's min corrects in Q_r), and the max of the twin is the pessimistic,
+safe-side estimate. "min" is the study's choice for its safety stream (SPEC
+4.2; the ``cost-min`` variant of ``sac-lag``) and "mean" sits between.
 
-One gradient step does (4.3c) (or 4.3f) on the critics, then (4.3d) (or
-4.1c) on the actor against the updated critics, then the temperature, then
-the targets. Steps start after the warm-up (uniform random actions) and come
-every ``update_every`` env steps, as in SAC.
+Why the code is shaped so:
+
+- Member k's reward twin and cost twin are the four heads of one
+  :class:`BatchedQEnsemble` (heads 0, 1 = Q_r^1, Q_r^2; 2, 3 = Q_c^1, Q_c^2;
+  the penalised form has heads 0, 1 only), with one target copy: every critic
+  pass is three batched products for both twins. One Adam over the four heads
+  is two critics' Adams at one ``critic_lr`` (Adam is elementwise and their
+  step counts are equal); one backward of L_r + L_c gives each head exactly the
+  gradient of its own loss, since the two losses reach disjoint heads.
+- alpha's Adam is a second parameter group of the actor's, so one optimiser
+  step moves both: log_alpha's gradient is closed-form in the actor pass's
+  log pi, and the actor loss uses alpha from the step's start.
+- A step's two noise draws per member go into one preallocated tensor and the
+  members' mini-batches into preallocated arrays; gradients are zeroed by one
+  ``torch._foreach_zero_`` over lists kept from the start.
+- Member k's parameters enter only its own term, so a member's run does not
+  depend on which or how many other seeds share its batch (tested bit for
+  bit). A finished member's slot goes on computing on an all-zero mini-batch;
+  all it produces is discarded.
+
+:class:`SACLagrangianLearner` holds the networks, optimisers and the gradient
+step (the multipliers are the caller's); :class:`SACLagrangian` puts acting,
+per-member replay, the multipliers and the update schedule on top of it as a
+:class:`suite.types.SeedBatchedAlgorithm`, which
+:func:`suite.batched.train_seed_batched` trains.
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,163 +87,68 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from algos.common.buffers import DEFAULT_CAPACITY, Batch, ReplayBuffer
+from algos.common.buffers import ReplayBuffer
+from algos.common.ensemble import (
+    BatchedQEnsemble,
+    BatchedSquashedGaussianActor,
+    build_members,
+    member_adam,
+    polyak_update_,
+)
 from algos.common.lagrange import LagrangeMultiplier
 from algos.common.networks import (
-    LOG_STD_MAX,
-    LOG_STD_MIN,
     ActionScale,
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
     gradient_steps_due,
-    optimizer_step,
-    soft_update,
     target_copy,
 )
-from algos.common.seeding import (
-    derive_seed,
-    load_streams_state,
-    streams_state,
-    torch_generator,
-    torch_seeded,
+from algos.common.sac_family import (
+    TWIN_AGGREGATIONS,
+    DeterministicActorPolicy,
+    MemberBatch,
+    MemberStreams,
+    SACConfig,
+    actor_loss,
+    aggregate_twin,
+    bellman_target,
+    lockstep_steps,
+    member_streams,
+    soft_critic_target,
+    temperature_gradient,
+    temperature_loss,
+    twin_critic_loss,
 )
-from algos.ds_ahp_sac import (
-    dual_stream_actor_loss,
-    penalised_reward,
-    safety_target,
-)
-from algos.sac import SACConfig, Temperature, actor_loss, critic_loss, soft_critic_target
 from suite.errors import SuiteError
 from suite.types import EpisodeRecord, TaskSpec, Transition
 
+__all__ = [
+    "SACLagrangian",
+    "SACLagrangianConfig",
+    "SACLagrangianLearner",
+    "SACLagrangianSingleConfig",
+]
+
 CRITIC_MODES = ("separate-cost-critic", "penalised-reward")
-COST_AGGREGATIONS = ("min", "mean", "max")
+COST_AGGREGATIONS = TWIN_AGGREGATIONS
 MULTIPLIER_COSTS = ("episode", "batch")
-
-# ---------------------------------------------------------------------------
-# Loss maths (pure functions on tensors; shapes: B = batch size)
-# ---------------------------------------------------------------------------
-
-
-def cost_target(
-    cost: torch.Tensor,
-    done: torch.Tensor,
-    next_cost_q1: torch.Tensor,
-    next_cost_q2: torch.Tensor,
-    *,
-    gamma: float,
-    aggregation: str = "max",
-) -> torch.Tensor:
-    """(4.3b) y_c = c + gamma (1 - done) agg(Q_c_targ^1, Q_c_targ^2)(s', a'); no entropy term.
-
-    All (B,); ``done`` is the terminated flag only. The same expression as
-    DS-AHP-SAC's safety target (4.2b), which computes it. Call under no_grad.
-    """
-    return safety_target(
-        cost, done, next_cost_q1, next_cost_q2, gamma=gamma, aggregation=aggregation
-    )
-
-
-def penalised_target(
-    reward: torch.Tensor,
-    cost: torch.Tensor,
-    done: torch.Tensor,
-    next_q1: torch.Tensor,
-    next_q2: torch.Tensor,
-    next_log_prob: torch.Tensor,
-    *,
-    gamma: float,
-    alpha: float | torch.Tensor,
-    lam: float,
-) -> torch.Tensor:
-    """(4.3f) SAC's soft clipped double-Q target (4.1a) on the penalised reward r - lam c; (B,).
-
-    The target of DS-AHP-SAC's ``no-ds`` single stream, built from the same
-    two functions. Call under no_grad.
-    """
-    return soft_critic_target(
-        penalised_reward(reward, cost, lam),
-        done,
-        next_q1,
-        next_q2,
-        next_log_prob,
-        gamma=gamma,
-        alpha=alpha,
-    )
-
-
-def lagrangian_actor_loss(
-    log_prob: torch.Tensor,
-    q1: torch.Tensor,
-    q2: torch.Tensor,
-    cost_q1: torch.Tensor,
-    cost_q2: torch.Tensor,
-    *,
-    alpha: float | torch.Tensor,
-    lam: float,
-    aggregation: str = "max",
-) -> torch.Tensor:
-    """(4.3d) E[alpha log pi - min(Q_r^1, Q_r^2) + lam agg(Q_c^1, Q_c^2)] at a~; inputs (B,).
-
-    SAC's actor loss (4.1c) plus lam times the mean aggregated cost value: the
-    expression of DS-AHP-SAC's (4.2d), with the Lagrange multiplier as the weight.
-    """
-    return dual_stream_actor_loss(
-        log_prob, q1, q2, cost_q1, cost_q2, alpha=alpha, lam=lam, aggregation=aggregation
-    )
-
-
-def episode_cost_rate(record: EpisodeRecord) -> float:
-    """(4.3g)'s J_c for one finished episode: its cost per step (cost / length), as the limit."""
-    return record.episode_cost / max(record.length, 1)
-
-
-@dataclass(frozen=True)
-class CriticLosses:
-    """The critic losses of one mini-batch and the diagnostics they give."""
-
-    reward: torch.Tensor  # () L_r of (4.3c), or L_Q of (4.3f) on the penalised reward
-    cost: torch.Tensor | None  # () L_c of (4.3c); None with the penalised-reward critic
-    q_mean: float  # mean of Q^1, Q^2 over the batch
-    q_cost_mean: float | None  # mean of Q_c^1, Q_c^2; None with the penalised-reward critic
-
 
 # ---------------------------------------------------------------------------
 # Config
 # ---------------------------------------------------------------------------
 
-_SAC_FIELDS = tuple(field.name for field in dataclasses.fields(SACConfig))
-
 
 @dataclass(frozen=True)
-class SACLagrangianConfig:
-    """SAC-Lagrangian settings. Defaults: SPEC 4's shared defaults and SPEC 4.3, unless [ours].
+class SACLagrangianConfig(SACConfig):
+    """SAC-Lagrangian settings: :class:`SACConfig`'s fields (SPEC 4's shared defaults;
+    ``critic_hidden`` and ``critic_lr`` serve the reward and the cost critics alike)
+    and SPEC 4.3's, unless marked [ours].
 
     This is ``sac-lag`` (``critic="separate-cost-critic"``);
     :class:`SACLagrangianSingleConfig` is ``sac-lag-single``, the same fields
     with ``critic="penalised-reward"``.
     """
-
-    # -- the SAC family (SPEC 4, shared defaults; same meaning as in SACConfig) --
-    actor_hidden: tuple[int, ...] = (128, 128)  # actor MLP widths
-    critic_hidden: tuple[int, ...] = (64, 64)  # each Q network's MLP widths (reward and cost)
-    activation: str = "relu"  # hidden activation of every MLP [ours]
-    actor_lr: float = 3e-4  # Adam learning rate of the actor
-    critic_lr: float = 3e-4  # Adam learning rate of the reward and the cost critics
-    alpha_lr: float = 3e-4  # Adam learning rate of log_alpha
-    gamma: float = 0.99  # discount, of the reward and the cost critics
-    tau: float = 0.005  # polyak rate of both critics' targets (4.3e)
-    batch_size: int = 256  # mini-batch size
-    warmup_steps: int = 1000  # env steps of uniform random actions before learning
-    update_every: int = 4  # env steps between gradient updates after the warm-up
-    gradient_steps: int = 1  # gradient steps each time an update is due [ours]
-    autotune_alpha: bool = True  # (4.3e); False holds alpha at initial_alpha
-    initial_alpha: float = 1.0  # [ours, as SAC]
-    target_entropy: float | None = None  # H_target; None means -|A|
-    log_std_min: float = LOG_STD_MIN  # clamp of the actor's log-std [ours]
-    log_std_max: float = LOG_STD_MAX
-    buffer_capacity: int = DEFAULT_CAPACITY  # replay capacity (FIFO), 5e5
 
     # -- the critic (4.3a-f) --
     critic: str = "separate-cost-critic"  # "separate-cost-critic" (sac-lag) | "penalised-reward"
@@ -235,8 +161,7 @@ class SACLagrangianConfig:
     multiplier_cost: str = "episode"  # J_c: "episode" (cost rate per episode) | "batch" [ours]
 
     def __post_init__(self) -> None:
-        # The SAC-family fields follow SACConfig's rules, so the rules live in one place.
-        SACConfig(**{name: getattr(self, name) for name in _SAC_FIELDS})
+        super().__post_init__()  # the SAC fields' rules first
         for name, allowed in (
             ("critic", CRITIC_MODES),
             ("cost_aggregation", COST_AGGREGATIONS),
@@ -263,21 +188,414 @@ class SACLagrangianConfig:
 class SACLagrangianSingleConfig(SACLagrangianConfig):
     """``sac-lag-single``: :class:`SACLagrangianConfig` with the penalised-reward critic (4.3f).
 
-    A separate class only so that the registry's id ``sac-lag-single`` has
-    its own defaults; ``cost_aggregation`` is unused by this critic.
+    A separate class only so that the registry's id ``sac-lag-single`` has its
+    own defaults; ``cost_aggregation`` is unused by this critic.
     """
 
     critic: str = "penalised-reward"
 
 
 # ---------------------------------------------------------------------------
-# The algorithm
+# Loss maths: pure functions; ... is any leading shape ((K,) for K members, or
+# none), B the batch (the last axis, over which expectations are means)
 # ---------------------------------------------------------------------------
 
 
-class SACLagrangian:
-    """SAC-Lagrangian (SPEC 4.3), either form by ``config.critic``; run by ``suite.rollout``."""
+def cost_target(
+    cost: torch.Tensor,
+    done: torch.Tensor,
+    next_cost_q1: torch.Tensor,
+    next_cost_q2: torch.Tensor,
+    *,
+    gamma: float,
+    aggregation: str = "max",
+) -> torch.Tensor:
+    """(4.3b) y_c = c + gamma (1 - done) agg(Q_c_targ^1, Q_c_targ^2)(s', a'), (..., B).
 
+    No entropy term: the cost critic estimates the discounted cost alone.
+    ``done`` is the terminated flag only. Call under ``torch.no_grad()``.
+    """
+    next_value = aggregate_twin(next_cost_q1, next_cost_q2, aggregation)  # (..., B)
+    return bellman_target(cost, done, next_value, gamma=gamma)
+
+
+def penalised_reward(
+    reward: torch.Tensor, cost: torch.Tensor, lam: float | torch.Tensor
+) -> torch.Tensor:
+    """r - lam c, (..., B); ``lam`` a float or (..., 1)."""
+    return reward - lam * cost
+
+
+def penalised_target(
+    reward: torch.Tensor,
+    cost: torch.Tensor,
+    done: torch.Tensor,
+    next_q1: torch.Tensor,
+    next_q2: torch.Tensor,
+    next_log_prob: torch.Tensor,
+    *,
+    gamma: float,
+    alpha: float | torch.Tensor,
+    lam: float | torch.Tensor,
+) -> torch.Tensor:
+    """(4.3f) SAC's soft clipped double-Q target (4.1a) on the penalised reward r - lam c.
+
+    All tensors (..., B); ``alpha`` and ``lam`` floats or (..., 1). Call under
+    ``torch.no_grad()``.
+    """
+    return soft_critic_target(
+        penalised_reward(reward, cost, lam),
+        done,
+        next_q1,
+        next_q2,
+        next_log_prob,
+        gamma=gamma,
+        alpha=alpha,
+    )
+
+
+def lagrangian_actor_loss(
+    log_prob: torch.Tensor,
+    q1: torch.Tensor,
+    q2: torch.Tensor,
+    cost_q1: torch.Tensor,
+    cost_q2: torch.Tensor,
+    *,
+    alpha: float | torch.Tensor,
+    lam: float | torch.Tensor,
+    aggregation: str = "max",
+) -> torch.Tensor:
+    """(4.3d) E[alpha log pi - min(Q_r^1, Q_r^2) + lam agg(Q_c^1, Q_c^2)] at a~ -> (...).
+
+    Inputs (..., B); ``alpha`` a float or (..., 1), ``lam`` a float or (...).
+    SAC's actor loss (4.1c) plus lam times the mean aggregated cost value (the
+    expectation is linear).
+    """
+    cost_value = aggregate_twin(cost_q1, cost_q2, aggregation).mean(dim=-1)  # (...)
+    return actor_loss(log_prob, torch.minimum(q1, q2), alpha) + lam * cost_value
+
+
+def episode_cost_rate(record: EpisodeRecord) -> float:
+    """(4.3g)'s J_c for one finished episode: its cost per step (cost / length), as the limit."""
+    return record.episode_cost / max(record.length, 1)
+
+
+# ---------------------------------------------------------------------------
+# The learner
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CriticLosses:
+    """The critic losses of one step, per member, with their graphs."""
+
+    reward: torch.Tensor  # (K,) L_r of (4.3c), or L_Q of (4.3f) on the penalised reward
+    cost: torch.Tensor | None  # (K,) L_c of (4.3c); None with the penalised-reward critic
+    q: torch.Tensor  # (K, H, B) every head at (s, a), detached
+
+
+def _zero_gradients(parameters: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """Give every parameter a zero ``.grad`` (backward accumulates into it); the list of them."""
+    for parameter in parameters:
+        parameter.grad = torch.zeros_like(parameter)
+    return [parameter.grad for parameter in parameters]
+
+
+class SACLagrangianLearner:
+    """K SAC-Lagrangian learners (SPEC 4.3, either form) as one ensemble: networks,
+    optimisers and the gradient step; the multipliers are the caller's (lam per step).
+
+    Member k's actor, its reward twin, then its cost twin are initialised under
+    ``torch_seeded`` from ``network_seeds[k]``; it draws its update noise from
+    ``update_generators[k]``.
+    """
+
+    def __init__(
+        self,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        config: SACLagrangianConfig,
+        network_seeds: Sequence[int],
+        update_generators: Sequence[torch.Generator],
+    ) -> None:
+        if len(network_seeds) != len(update_generators) or not network_seeds:
+            raise SuiteError(
+                "a batched learner needs one network seed and one generator per member"
+            )
+        self.config = config
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.members = len(network_seeds)
+        self.separate_cost_critic = config.separate_cost_critic
+        self.update_generators = list(update_generators)
+
+        def build() -> tuple[SquashedGaussianActor, list[TwinQ]]:
+            # The construction order: the actor, the reward twin, the cost twin.
+            actor = SquashedGaussianActor(
+                obs_dim,
+                act_dim,
+                config.actor_hidden,
+                config.activation,
+                config.log_std_min,
+                config.log_std_max,
+            )
+            twins = [TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)]
+            if config.separate_cost_critic:
+                twins.append(TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation))
+            return actor, twins
+
+        unbatched = build_members(network_seeds, build)
+        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in unbatched])
+        # Heads 0, 1: the reward twin (on r - lam c in the penalised form); 2, 3: the cost twin.
+        self.critic = BatchedQEnsemble.from_twin_qs(
+            [twins for _, twins in unbatched],
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            activation=config.activation,
+        )
+        self.critic_target = target_copy(self.critic)
+        self._critic_parameters = list(self.critic.parameters())
+        self._target_parameters = list(self.critic_target.parameters())
+        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
+        # alpha_k = exp(log_alpha[k]), (K,); its Adam is a second group of the actor's
+        # (its own lr and moments), so one optimiser step moves both.
+        initial = float(np.log(config.initial_alpha)) if config.initial_alpha > 0 else -float("inf")
+        self.log_alpha = torch.full(
+            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
+        )
+        actor_groups = [{"params": list(self.actor.parameters()), "lr": config.actor_lr}]
+        if config.autotune_alpha:
+            actor_groups.append({"params": [self.log_alpha], "lr": config.alpha_lr})
+        self.actor_optimizer = member_adam(actor_groups)
+        # Gradients live in place from the start and are zeroed by one foreach call
+        # (Optimizer.zero_grad regroups the tensors by device and dtype every call).
+        self._critic_gradients = _zero_gradients(self._critic_parameters)
+        self._actor_gradients = _zero_gradients(actor_groups[0]["params"])
+        self.target_entropy = (
+            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
+        )
+        self.gradient_updates = 0
+        self._noise = torch.empty(2, self.members, config.batch_size, self.act_dim)
+
+    @classmethod
+    def from_rngs(
+        cls,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        config: SACLagrangianConfig,
+        rngs: Sequence[np.random.Generator],
+    ) -> tuple[SACLagrangianLearner, list[MemberStreams]]:
+        """A learner whose member k is built from ``rngs[k]``, and the members' streams."""
+        streams = [member_streams(rng) for rng in rngs]
+        learner = cls(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            config=config,
+            network_seeds=[stream.network_seed for stream in streams],
+            update_generators=[stream.update_generator for stream in streams],
+        )
+        return learner, streams
+
+    @property
+    def autotune_alpha(self) -> bool:
+        return self.log_alpha.requires_grad
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """alpha per member, detached, (K,)."""
+        return self.log_alpha.detach().exp()
+
+    def draw_noise(self, batch_size: int) -> torch.Tensor:
+        """A step's noise, (2, K, B, act_dim): [0] for a' at s', [1] for a~ at s, each
+        member's two randn((B, act_dim)) drawn in that order from its update generator."""
+        if self._noise.shape[2] != batch_size:
+            self._noise = torch.empty(2, self.members, batch_size, self.act_dim)
+        noise = self._noise
+        for k, generator in enumerate(self.update_generators):
+            torch.randn(noise.shape[2:], generator=generator, out=noise[0, k])
+            torch.randn(noise.shape[2:], generator=generator, out=noise[1, k])
+        return noise
+
+    def critic_losses(
+        self, batch: MemberBatch, next_noise: torch.Tensor, alpha: torch.Tensor, lam: torch.Tensor
+    ) -> CriticLosses:
+        """(4.3a-c), or (4.3f) with the penalised-reward critic; alpha and lam (K,),
+        ``next_noise`` (K, B, act_dim) for a' ~ pi(.|s'), one a' shared by both twins.
+
+        The targets come from the target critics under no_grad, so L_r reaches
+        only the reward heads and L_c only the cost heads.
+        """
+        config = self.config
+        alpha_column, lam_column = alpha[:, None], lam[:, None]  # (K, 1): broadcast over B
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor.sample_with_noise(
+                batch.next_obs, next_noise
+            )  # (K, B, act_dim), (K, B)
+            next_q = self.critic_target(batch.next_obs, next_action)  # (K, H, B)
+            if self.separate_cost_critic:
+                target = soft_critic_target(
+                    batch.reward,
+                    batch.done,
+                    next_q[:, 0],
+                    next_q[:, 1],
+                    next_log_prob,
+                    gamma=config.gamma,
+                    alpha=alpha_column,
+                )  # (K, B) (4.3a)
+                target_cost = cost_target(
+                    batch.cost,
+                    batch.done,
+                    next_q[:, 2],
+                    next_q[:, 3],
+                    gamma=config.gamma,
+                    aggregation=config.cost_aggregation,
+                )  # (K, B) (4.3b)
+            else:
+                target = penalised_target(
+                    batch.reward,
+                    batch.cost,
+                    batch.done,
+                    next_q[:, 0],
+                    next_q[:, 1],
+                    next_log_prob,
+                    gamma=config.gamma,
+                    alpha=alpha_column,
+                    lam=lam_column,
+                )  # (K, B) (4.3f)
+        q = self.critic(batch.obs, batch.action)  # (K, H, B)
+        reward_loss = twin_critic_loss(q[:, :2], target)  # (K,)
+        cost_loss = (
+            twin_critic_loss(q[:, 2:], target_cost) if self.separate_cost_critic else None
+        )  # (K,)
+        return CriticLosses(reward_loss, cost_loss, q.detach())
+
+    def actor_losses(
+        self, obs: torch.Tensor, noise: torch.Tensor, alpha: torch.Tensor, lam: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(4.3d), or (4.1c) with the penalised-reward critic, at a~ from ``noise``
+        (K, B, act_dim); alpha and lam (K,) -> (loss (K,), log pi (K, B))."""
+        action, log_prob = self.actor.sample_with_noise(obs, noise)
+        q_pi = self.critic(obs, action)  # (K, H, B)
+        if self.separate_cost_critic:
+            loss = lagrangian_actor_loss(
+                log_prob,
+                q_pi[:, 0],
+                q_pi[:, 1],
+                q_pi[:, 2],
+                q_pi[:, 3],
+                alpha=alpha[:, None],
+                lam=lam,
+                aggregation=self.config.cost_aggregation,
+            )  # (K,)
+        else:
+            loss = actor_loss(log_prob, torch.minimum(q_pi[:, 0], q_pi[:, 1]), alpha[:, None])
+        return loss, log_prob
+
+    def gradient_step(self, batch: MemberBatch, lam: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One SAC-Lagrangian gradient step for every member at multipliers ``lam`` (K,).
+
+        Returns detached (K,) diagnostics (``lam`` and ``average_cost`` excepted,
+        which belong to the multipliers).
+        """
+        alpha = self.alpha  # (K,) fixed for this step
+        noise = self.draw_noise(batch.obs.shape[1])
+
+        # (4.3a-c) or (4.3f): the critics, L_r + L_c in one backward (disjoint heads)
+        losses = self.critic_losses(batch, noise[0], alpha, lam)
+        total = losses.reward if losses.cost is None else losses.reward + losses.cost
+        torch._foreach_zero_(self._critic_gradients)
+        total.sum().backward()
+        self.critic_optimizer.step()
+
+        # (4.3d) or (4.1c): the actor, through the updated critics (their weights frozen
+        # here); (4.3e) alpha by its closed-form gradient, in the same optimiser step
+        with frozen_parameters(self._critic_parameters):
+            loss_actor, log_prob = self.actor_losses(batch.obs, noise[1], alpha, lam)
+            torch._foreach_zero_(self._actor_gradients)
+            loss_actor.sum().backward()
+        log_prob = log_prob.detach()  # (K, B)
+        diagnostics: dict[str, torch.Tensor] = {}
+        if self.autotune_alpha:
+            diagnostics["alpha_loss"] = temperature_loss(
+                self.log_alpha.detach(), log_prob, self.target_entropy
+            )  # (K,) before the step
+            self.log_alpha.grad = temperature_gradient(log_prob, self.target_entropy)
+        self.actor_optimizer.step()
+        polyak_update_(self._target_parameters, self._critic_parameters, self.config.tau)
+        self.gradient_updates += 1
+
+        head_means = losses.q.mean(dim=-1)  # (K, H)
+        diagnostics.update(
+            critic_loss=losses.reward.detach(),
+            actor_loss=loss_actor.detach(),
+            alpha=alpha,
+            entropy=-log_prob.mean(dim=-1),
+            q_mean=0.5 * (head_means[:, 0] + head_means[:, 1]),
+        )
+        if losses.cost is not None:
+            diagnostics["cost_critic_loss"] = losses.cost.detach()
+            diagnostics["q_cost_mean"] = 0.5 * (head_means[:, 2] + head_means[:, 3])
+        return diagnostics
+
+
+# ---------------------------------------------------------------------------
+# The seed-batched algorithm (suite.types.SeedBatchedAlgorithm)
+# ---------------------------------------------------------------------------
+
+# The diagnostics update() reports, in its order (those a form lacks are skipped).
+DIAGNOSTICS = (
+    "lam",
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "entropy",
+    "q_mean",
+    "cost_critic_loss",
+    "q_cost_mean",
+    "average_cost",
+    "alpha_loss",
+)
+# The fields of a stacked mini-batch, as ReplayBuffer names its arrays (float32; bool).
+_FLOAT_FIELDS = ("obs", "action", "reward", "cost", "next_obs")
+_FLAG_FIELDS = ("terminated", "truncated")
+
+
+@dataclass
+class _SACLagrangianMember:
+    """What one member holds besides its networks: streams, replay, multiplier, counters."""
+
+    rng: np.random.Generator
+    streams: MemberStreams
+    buffer: ReplayBuffer
+    multiplier: LagrangeMultiplier
+    env_steps: int = 0
+    episodes_done: int = 0
+    gradient_updates: int = 0
+    pending_updates: int = 0
+    average_cost: float | None = None  # the last J_c given to the multiplier (4.3g)
+    finished: bool = False
+    final_actor: SquashedGaussianActor | None = None
+
+    def step_multiplier(self, average_cost: float) -> None:
+        self.average_cost = float(average_cost)
+        self.multiplier.update(self.average_cost)
+
+
+class SACLagrangian:
+    """K seeds of SAC-Lagrangian (SPEC 4.3, either form by ``config.critic``, any variant)
+    in lockstep: :class:`SACLagrangianLearner` plus, per member, acting, replay, the
+    multiplier and the update schedule.
+
+    Member k draws its streams from ``rngs[k]`` (:func:`member_streams`), takes its
+    warm-up actions from it, its action noise from its own generator, and samples
+    its own :class:`ReplayBuffer` with its own stream; the update schedule
+    (:func:`gradient_steps_due`) is counted per member.
+    """
+
+    # Both forms: the config's ``critic`` picks one (the registry builds sac-lag-single's
+    # config from SACLagrangianSingleConfig).
     Config = SACLagrangianConfig
 
     def __init__(
@@ -287,7 +605,7 @@ class SACLagrangian:
         action_space: gym.Space,
         task: TaskSpec,
         config: SACLagrangianConfig,
-        rng: np.random.Generator,
+        rngs: Sequence[np.random.Generator],
     ) -> None:
         if not isinstance(observation_space, gym.spaces.Box):
             raise SuiteError(
@@ -297,327 +615,268 @@ class SACLagrangian:
             raise SuiteError(
                 f"SAC-Lagrangian needs a SACLagrangianConfig, got {type(config).__name__}"
             )
+        rngs = list(rngs)
+        if not rngs:
+            raise SuiteError("a seed batch needs at least one member (one rng per member)")
         self.config = config
         self.task = task
         self.action_scale = ActionScale.from_space(action_space)
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = self.action_scale.act_dim
-
-        # Every random stream fans out from ``rng``, as in SAC: warm-up actions
-        # use it directly; networks, action noise, update noise and replay
-        # sampling get seeds drawn from it here, once.
-        self._rng = rng
-        network_seed = derive_seed(rng)
-        self._act_generator = torch_generator(derive_seed(rng))
-        self._update_generator = torch_generator(derive_seed(rng))
-        self._sample_rng = np.random.default_rng(derive_seed(rng))
-
-        with torch_seeded(network_seed):
-            self.actor = SquashedGaussianActor(
-                self.obs_dim,
-                self.act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_min,
-                config.log_std_max,
+        self.members = len(rngs)
+        self.learner, streams = SACLagrangianLearner.from_rngs(
+            obs_dim=self.obs_dim, act_dim=self.act_dim, config=config, rngs=rngs
+        )
+        self._members = [
+            _SACLagrangianMember(
+                rng,
+                member_streams,
+                ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity),
+                LagrangeMultiplier(
+                    cost_limit=task.cost_limit,
+                    initial_value=config.multiplier_init,
+                    lr=config.multiplier_lr,
+                    lower=0.0,
+                    upper=config.multiplier_max,
+                ),
             )
-            # The reward critic (on r - lam c in the penalised form), then the cost critic.
-            self.critic = TwinQ(self.obs_dim, self.act_dim, config.critic_hidden, config.activation)
-            self.cost_critic = (
-                TwinQ(self.obs_dim, self.act_dim, config.critic_hidden, config.activation)
-                if config.separate_cost_critic
-                else None
-            )
-        self.critic_target = target_copy(self.critic)
-        self.cost_critic_target = (
-            None if self.cost_critic is None else target_copy(self.cost_critic)
-        )
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
-        self.cost_critic_optimizer = (
-            None
-            if self.cost_critic is None
-            else torch.optim.Adam(self.cost_critic.parameters(), lr=config.critic_lr)
-        )
-        target_entropy = (
-            -float(self.act_dim) if config.target_entropy is None else config.target_entropy
-        )
-        self.temperature = Temperature(
-            initial_alpha=config.initial_alpha,
-            target_entropy=target_entropy,
-            lr=config.alpha_lr,
-            autotune=config.autotune_alpha,
-        )
-        self.multiplier = LagrangeMultiplier(
-            cost_limit=task.cost_limit,
-            initial_value=config.multiplier_init,
-            lr=config.multiplier_lr,
-            lower=0.0,
-            upper=config.multiplier_max,
-        )
-        self.buffer = ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity)
+            for rng, member_streams in zip(rngs, streams)
+        ]
 
-        self.env_steps = 0  # transitions observed
-        self.episodes_done = 0  # finished episodes observed
-        self.gradient_updates = 0  # gradient steps taken
-        self.average_cost: float | None = None  # the last J_c given to the multiplier (4.3g)
-        self._pending_updates = 0  # gradient steps due at the next update()
+        # One stacked mini-batch, reused every step: member k's rows are slot k of
+        # each array, and the tensors share the arrays' memory.
+        members, batch = self.members, config.batch_size
+        self._batch_arrays = {
+            "obs": np.zeros((members, batch, self.obs_dim), dtype=np.float32),
+            "action": np.zeros((members, batch, self.act_dim), dtype=np.float32),
+            "reward": np.zeros((members, batch), dtype=np.float32),
+            "cost": np.zeros((members, batch), dtype=np.float32),
+            "next_obs": np.zeros((members, batch, self.obs_dim), dtype=np.float32),
+            "terminated": np.zeros((members, batch), dtype=np.float32),
+            "truncated": np.zeros((members, batch), dtype=np.float32),
+        }
+        self._batch = MemberBatch(
+            **{name: torch.from_numpy(array) for name, array in self._batch_arrays.items()}
+        )
 
     @property
-    def lam(self) -> float:
-        """The Lagrange multiplier's current value."""
-        return self.multiplier.value
+    def separate_cost_critic(self) -> bool:
+        return self.config.separate_cost_critic
 
-    # -- the Algorithm protocol ------------------------------------------------
+    def lam(self, member: int) -> float:
+        """Member ``member``'s Lagrange multiplier now."""
+        return self._members[member].multiplier.value
 
-    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
-        """An env action: tanh(mean) if ``deterministic``, uniform during warm-up, else pi(.|s)."""
-        # inference_mode, not no_grad: acting never needs autograd's bookkeeping.
-        if deterministic:
-            with torch.inference_mode():
-                unit = self.actor.deterministic(self._obs_tensor(obs))[0].numpy()
-        elif self.env_steps < self.config.warmup_steps:
-            unit = self._rng.uniform(-1.0, 1.0, size=self.act_dim)
-        else:
-            with torch.inference_mode():
-                action = self.actor.sample_action(
-                    self._obs_tensor(obs), generator=self._act_generator
+    # -- the SeedBatchedAlgorithm protocol ---------------------------------------
+
+    def act(self, obs: np.ndarray, active: Sequence[int]) -> np.ndarray:
+        """(K, obs_dim) -> (K, act_dim): uniform during a member's warm-up (from its rng),
+        else pi(.|s) with its own action noise; the rows of inactive members are zeros."""
+        units = np.zeros((self.members, self.act_dim), dtype=np.float32)
+        warmup = self.config.warmup_steps
+        learning = []
+        for k in active:
+            member = self._members[k]
+            if member.env_steps < warmup:
+                # float64 draws, rounded to float32 as to_env would.
+                units[k] = member.rng.uniform(-1.0, 1.0, size=self.act_dim)
+            else:
+                learning.append(k)
+        if learning:
+            # Each member's noise: randn((1, act_dim)) from its action generator; the
+            # other rows' noise is zero and unused.
+            noise = torch.zeros(self.members, 1, self.act_dim)
+            for k in learning:
+                noise[k] = torch.randn(
+                    (1, self.act_dim), generator=self._members[k].streams.act_generator
                 )
-            unit = action[0].numpy()
-        return self.action_scale.to_env(unit)
+            obs_tensor = torch.as_tensor(
+                np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
+            )
+            with torch.inference_mode():
+                mean, log_std = self.learner.actor(obs_tensor)  # (K, 1, act_dim) each
+                # The sampled action without its log-prob, which acting does not need.
+                sampled = torch.tanh(mean + log_std.exp() * noise)[:, 0].numpy()
+            units[learning] = sampled[learning]
+        return self.action_scale.to_env(units)
 
-    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
-        """Store the transition (action in the unit box), step the multiplier, schedule updates.
-
-        With ``multiplier_cost="episode"`` each finished episode's cost rate
-        steps the multiplier once (4.3g), warm-up episodes included.
-        """
+    def observe(
+        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
+    ) -> None:
+        """Store the transition (action in the unit box), count, step the member's multiplier
+        on each finished episode's cost rate (warm-up episodes included), schedule updates."""
+        state = self._members[member]
         transition = self.action_scale.unit_transition(transition)
-        self.buffer.add(transition)
-        self.env_steps += 1
-        self.episodes_done += len(finished_episodes)
-        if self.config.multiplier_cost == "episode":
+        state.buffer.add(transition)
+        state.env_steps += 1
+        state.episodes_done += len(finished_episodes)
+        config = self.config
+        if config.multiplier_cost == "episode":
             for record in finished_episodes:
-                self._step_multiplier(episode_cost_rate(record))
-        self._pending_updates += gradient_steps_due(self.env_steps, self.config)
+                state.step_multiplier(episode_cost_rate(record))
+        state.pending_updates += gradient_steps_due(state.env_steps, config)
 
-    def update(self) -> dict[str, float]:
-        """Take the gradient steps that are due; their mean diagnostics, or {} if none."""
-        steps, self._pending_updates = self._pending_updates, 0
-        if steps == 0 or len(self.buffer) < self.config.batch_size:
-            return {}
-        totals: dict[str, float] = {}
+    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
+        """The gradient steps due, for every active member at once; per member the mean of
+        its steps' diagnostics, or {} where none was taken."""
+        reports: list[dict[str, float]] = [{} for _ in range(self.members)]
+        active = list(active)
+        if not active:
+            return reports
+        pending = {k: self._members[k].pending_updates for k in active}
+        for k in active:
+            self._members[k].pending_updates = 0
+        steps = lockstep_steps(pending)
+        if steps == 0 or len(self._members[active[0]].buffer) < self.config.batch_size:
+            return reports
+        totals: list[dict[str, float]] = [{} for _ in range(self.members)]
         for _ in range(steps):
-            for key, value in self._gradient_step().items():
-                totals[key] = totals.get(key, 0.0) + value
-        return {key: value / steps for key, value in totals.items()}
+            for k, values in self._gradient_step(active).items():
+                member_totals = totals[k]
+                for key, value in values.items():
+                    member_totals[key] = member_totals.get(key, 0.0) + value
+        for k in active:
+            reports[k] = {key: value / steps for key, value in totals[k].items()}
+        return reports
+
+    def finish(self, member: int) -> None:
+        """Member ``member`` is done: copy out its final actor; its slot trains on zeros."""
+        state = self._members[member]
+        state.finished = True
+        state.final_actor = self.learner.actor.member_actor(member)
+        for array in self._batch_arrays.values():
+            array[member] = 0.0
+
+    def policy(self, member: int) -> DeterministicActorPolicy:
+        """A finished member's final policy: tanh of its actor's mean, deterministic."""
+        final_actor = self._members[member].final_actor
+        if final_actor is None:
+            raise SuiteError(f"member {member} has not finished; it has no final policy yet")
+        return DeterministicActorPolicy(final_actor, self.action_scale)
 
     # -- learning ----------------------------------------------------------------
 
-    def critic_losses(
-        self, batch: Batch, *, alpha: torch.Tensor | float, lam: float
-    ) -> CriticLosses:
-        """(4.3a-c), or (4.3f) with the penalised-reward critic, on ``batch``; with their graphs.
+    def _sample_batch(self, active: Sequence[int]) -> MemberBatch:
+        """Member k's mini-batch into slot k, drawn from its replay with its sampling stream."""
+        arrays, batch_size = self._batch_arrays, self.config.batch_size
+        for k in active:
+            state = self._members[k]
+            indices = state.buffer.sample_indices(batch_size, state.streams.sample_rng)
+            for name in _FLOAT_FIELDS:  # gathered straight into slot k (indices are in range)
+                np.take(
+                    getattr(state.buffer, name), indices, axis=0, out=arrays[name][k], mode="clip"
+                )
+            for name in _FLAG_FIELDS:  # bool flags as the 0/1 float32 masks of Batch
+                arrays[name][k] = getattr(state.buffer, name)[indices]
+        return self._batch
 
-        The targets come from the target critics and one a' ~ pi(.|s'), shared
-        by both critics, under no_grad: L_r reaches only the reward critic's
-        parameters and L_c only the cost critic's.
-        """
+    def _gradient_step(self, active: Sequence[int]) -> dict[int, dict[str, float]]:
+        """One gradient step of every member; the diagnostics of the active ones."""
         config = self.config
-        with torch.no_grad():
-            next_action, next_log_prob = self.actor.sample(
-                batch.next_obs, generator=self._update_generator
-            )  # (B, act_dim), (B,)
-            next_q1, next_q2 = self.critic_target(batch.next_obs, next_action)  # (B,) each
-            if self.cost_critic is None:  # (4.3f)
-                target = penalised_target(
-                    batch.reward,
-                    batch.cost,
-                    batch.done,
-                    next_q1,
-                    next_q2,
-                    next_log_prob,
-                    gamma=config.gamma,
-                    alpha=alpha,
-                    lam=lam,
-                )  # (B,)
-            else:  # (4.3a)
-                target = soft_critic_target(
-                    batch.reward,
-                    batch.done,
-                    next_q1,
-                    next_q2,
-                    next_log_prob,
-                    gamma=config.gamma,
-                    alpha=alpha,
-                )  # (B,)
-        q1, q2 = self.critic(batch.obs, batch.action)  # (B,) each
-        reward_loss = critic_loss(q1, q2, target)
-        q_mean = float(0.5 * (q1.detach().mean() + q2.detach().mean()))
-        if self.cost_critic is None:
-            return CriticLosses(reward_loss, None, q_mean, None)
-
-        with torch.no_grad():  # (4.3b)
-            next_cost_q1, next_cost_q2 = self.cost_critic_target(batch.next_obs, next_action)
-            target_cost = cost_target(
-                batch.cost,
-                batch.done,
-                next_cost_q1,
-                next_cost_q2,
-                gamma=config.gamma,
-                aggregation=config.cost_aggregation,
-            )  # (B,)
-        cost_q1, cost_q2 = self.cost_critic(batch.obs, batch.action)  # (B,) each
-        cost_loss = critic_loss(cost_q1, cost_q2, target_cost)
-        q_cost_mean = float(0.5 * (cost_q1.detach().mean() + cost_q2.detach().mean()))
-        return CriticLosses(reward_loss, cost_loss, q_mean, q_cost_mean)
-
-    def policy_loss(
-        self, obs: torch.Tensor, *, alpha: torch.Tensor | float, lam: float
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(4.3d), or SAC's (4.1c) with the penalised-reward critic; returns (loss, log pi (B,))."""
-        action, log_prob = self.actor.sample(obs, generator=self._update_generator)
-        q1, q2 = self.critic(obs, action)  # (B,) each
-        if self.cost_critic is None:
-            return actor_loss(log_prob, q1, q2, alpha), log_prob
-        cost_q1, cost_q2 = self.cost_critic(obs, action)  # (B,) each
-        loss = lagrangian_actor_loss(
-            log_prob,
-            q1,
-            q2,
-            cost_q1,
-            cost_q2,
-            alpha=alpha,
-            lam=lam,
-            aggregation=self.config.cost_aggregation,
+        batch = self._sample_batch(active)
+        lam_values = [state.multiplier.value for state in self._members]  # fixed for this step
+        diagnostics = self.learner.gradient_step(
+            batch, torch.tensor(lam_values, dtype=torch.float32)
         )
-        return loss, log_prob
-
-    def _gradient_step(self) -> dict[str, float]:
-        config = self.config
-        batch = self.buffer.sample(config.batch_size, self._sample_rng)
-        alpha = self.temperature.alpha  # () detached, fixed for this step
-        lam = self.lam  # fixed for this step
-
-        # (4.3c) or (4.3f): the critics
-        losses = self.critic_losses(batch, alpha=alpha, lam=lam)
-        optimizer_step(self.critic_optimizer, losses.reward)
-        if losses.cost is not None:
-            optimizer_step(self.cost_critic_optimizer, losses.cost)
-
-        # (4.3d) or (4.1c): the actor, through the updated critics (their weights frozen here)
-        with frozen_parameters(*self._critics()):
-            loss_actor, log_prob = self.policy_loss(batch.obs, alpha=alpha, lam=lam)
-            optimizer_step(self.actor_optimizer, loss_actor)
-
-        # (4.3e) temperature and targets
-        loss_alpha = self.temperature.update(log_prob)
-        soft_update(self.critic_target, self.critic, config.tau)
-        if self.cost_critic is not None:
-            soft_update(self.cost_critic_target, self.cost_critic, config.tau)
+        keys = [key for key in DIAGNOSTICS if key in diagnostics]
+        values = torch.stack([diagnostics[key] for key in keys]).tolist()  # one host copy
         if config.multiplier_cost == "batch":
-            self._step_multiplier(float(batch.cost.mean()))
-        self.gradient_updates += 1
-
-        diagnostics = {
-            "lam": float(lam),
-            "critic_loss": float(losses.reward.item()),
-            "actor_loss": float(loss_actor.item()),
-            "alpha": float(alpha.item()),
-            "entropy": float(-log_prob.detach().mean().item()),
-            "q_mean": losses.q_mean,
-        }
-        if losses.cost is not None:
-            diagnostics["cost_critic_loss"] = float(losses.cost.item())
-            diagnostics["q_cost_mean"] = float(losses.q_cost_mean)
-        if self.average_cost is not None:
-            diagnostics["average_cost"] = self.average_cost
-        if loss_alpha is not None:
-            diagnostics["alpha_loss"] = loss_alpha
-        return diagnostics
-
-    def _step_multiplier(self, average_cost: float) -> None:
-        self.average_cost = float(average_cost)
-        self.multiplier.update(self.average_cost)
-
-    def _critics(self) -> list[TwinQ]:
-        return [self.critic] if self.cost_critic is None else [self.critic, self.cost_critic]
-
-    def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, self.obs_dim))
+            batch_costs = batch.cost.mean(dim=-1).tolist()  # (K,) each member's mean cost
+            for k in active:
+                self._members[k].step_multiplier(batch_costs[k])
+        reports: dict[int, dict[str, float]] = {}
+        for k in active:
+            state = self._members[k]
+            state.gradient_updates += 1
+            per_member = {key: row[k] for key, row in zip(keys, values)}
+            report = {"lam": float(lam_values[k])}
+            for key in DIAGNOSTICS[1:]:
+                if key in per_member:
+                    report[key] = per_member[key]
+                elif key == "average_cost" and state.average_cost is not None:
+                    report[key] = state.average_cost
+            reports[k] = report
+        return reports
 
     # -- checkpoints -------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training identically, as a deep copy.
+        """Everything needed to continue every member identically, as a deep copy.
 
         Holds only tensors, plain containers and numbers, so it survives
-        ``torch.save`` / ``torch.load(..., weights_only=True)``.
+        ``torch.save`` / ``torch.load(..., weights_only=True)``. A finished
+        member's slot computes on zeros, which need no saving.
         """
-        state = {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "temperature": self.temperature.state_dict(),
-            "multiplier": self.multiplier.state_dict(),
-            "buffer": self.buffer.state_dict(),
-            "counters": {
-                "env_steps": self.env_steps,
-                "episodes_done": self.episodes_done,
-                "gradient_updates": self.gradient_updates,
-                "pending_updates": self._pending_updates,
-                "average_cost": self.average_cost,
-            },
-            **streams_state(
-                rng=self._rng,
-                sample_rng=self._sample_rng,
-                act_generator=self._act_generator,
-                update_generator=self._update_generator,
-            ),
-        }
-        if self.cost_critic is not None:
-            state["cost_critic"] = self.cost_critic.state_dict()
-            state["cost_critic_target"] = self.cost_critic_target.state_dict()
-            state["cost_critic_optimizer"] = self.cost_critic_optimizer.state_dict()
-        return copy.deepcopy(state)
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a state from :meth:`state_dict` (same spaces and config)."""
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.critic_target.load_state_dict(state["critic_target"])
-        if self.cost_critic is not None:
-            self.cost_critic.load_state_dict(state["cost_critic"])
-            self.cost_critic_target.load_state_dict(state["cost_critic_target"])
-            self.cost_critic_optimizer.load_state_dict(state["cost_critic_optimizer"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.temperature.load_state_dict(state["temperature"])
-        self.multiplier.load_state_dict(state["multiplier"])
-        self.buffer.load_state_dict(state["buffer"])
-        counters = state["counters"]
-        self.env_steps = int(counters["env_steps"])
-        self.episodes_done = int(counters["episodes_done"])
-        self.gradient_updates = int(counters["gradient_updates"])
-        self._pending_updates = int(counters["pending_updates"])
-        average_cost = counters["average_cost"]
-        self.average_cost = None if average_cost is None else float(average_cost)
-        load_streams_state(
-            state,
-            rng=self._rng,
-            sample_rng=self._sample_rng,
-            act_generator=self._act_generator,
-            update_generator=self._update_generator,
+        learner = self.learner
+        members = []
+        for state in self._members:
+            members.append(
+                {
+                    "buffer": state.buffer.state_dict(),
+                    "multiplier": state.multiplier.state_dict(),
+                    "counters": {
+                        "env_steps": state.env_steps,
+                        "episodes_done": state.episodes_done,
+                        "gradient_updates": state.gradient_updates,
+                        "pending_updates": state.pending_updates,
+                        "average_cost": state.average_cost,
+                        "finished": state.finished,
+                    },
+                    "final_actor": (
+                        None if state.final_actor is None else state.final_actor.state_dict()
+                    ),
+                    **state.streams.state(state.rng),
+                }
+            )
+        return copy.deepcopy(
+            {
+                "critic_mode": self.config.critic,
+                "actor": learner.actor.state_dict(),
+                "critic": learner.critic.state_dict(),
+                "critic_target": learner.critic_target.state_dict(),
+                "actor_optimizer": learner.actor_optimizer.state_dict(),
+                "critic_optimizer": learner.critic_optimizer.state_dict(),
+                "log_alpha": learner.log_alpha.detach(),
+                "gradient_updates": learner.gradient_updates,
+                "members": members,
+            }
         )
 
-
-class SACLagrangianSingle(SACLagrangian):
-    """``sac-lag-single``: the same algorithm, its ``Config`` defaulting to the penalised reward.
-
-    It adds nothing: the registry builds an id's config from its class's
-    ``Config``, so a second id with other defaults needs a second name.
-    """
-
-    Config = SACLagrangianSingleConfig
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
+        if len(state["members"]) != self.members:
+            raise SuiteError(
+                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
+            )
+        if state["critic_mode"] != self.config.critic:
+            raise SuiteError(
+                f"a checkpoint of the {state['critic_mode']!r} critic cannot restore "
+                f"a {self.config.critic!r} one"
+            )
+        learner = self.learner
+        learner.actor.load_state_dict(state["actor"])
+        learner.critic.load_state_dict(state["critic"])
+        learner.critic_target.load_state_dict(state["critic_target"])
+        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        with torch.no_grad():
+            learner.log_alpha.copy_(state["log_alpha"])
+        learner.gradient_updates = int(state["gradient_updates"])
+        for arrays in self._batch_arrays.values():
+            arrays[...] = 0.0
+        for k, (member, saved) in enumerate(zip(self._members, state["members"])):
+            member.buffer.load_state_dict(saved["buffer"])
+            member.multiplier.load_state_dict(saved["multiplier"])
+            counters = saved["counters"]
+            member.env_steps = int(counters["env_steps"])
+            member.episodes_done = int(counters["episodes_done"])
+            member.gradient_updates = int(counters["gradient_updates"])
+            member.pending_updates = int(counters["pending_updates"])
+            average_cost = counters["average_cost"]
+            member.average_cost = None if average_cost is None else float(average_cost)
+            member.finished = bool(counters["finished"])
+            member.final_actor = None
+            if saved["final_actor"] is not None:
+                member.final_actor = learner.actor.member_actor(k)
+                member.final_actor.load_state_dict(saved["final_actor"])
+            member.streams.load_state(saved, member.rng)

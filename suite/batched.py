@@ -1,38 +1,27 @@
-"""Seed-batched training: K seeds of one algorithm in one process, as one ensemble.
+"""The lockstep loop: every run of an off-policy algorithm, one seed or a seed batch.
 
 :func:`train_seed_batched` runs K jobs that differ only in their seed as K
-*members* of the algorithm's seed-batched class (a
-:class:`suite.types.SeedBatchedAlgorithm`, registered as the algorithm's
-``seed_batched`` entry point; e.g. :class:`algos.batched_sac.SeedBatchedSAC`):
-network weights with a leading member axis, one environment per member
+*members* of the algorithm's class (a :class:`suite.types.SeedBatchedAlgorithm`,
+registered with ``batched=True``; e.g. :class:`algos.sac.SAC`): network
+weights with a leading member axis, one environment per member
 (``runner.make_env``, so any task's env), one replay per member, and per
-member its own random streams and optimiser state. It returns one
-:class:`JobResult` per job, with the meaning of :func:`suite.runner.execute`'s.
+member its own random streams and optimiser state. One job alone is K = 1
+(:func:`suite.runner.execute` calls this). It returns one :class:`JobResult`
+per job.
 
-**Member k is the unbatched run with its seed.** Everything random is drawn
-as the unbatched job draws it from ``run_seeds(job.seed)``:
+**Member k is the run with its seed, whatever shares its batch.** Everything
+random is drawn from ``run_seeds(job.seed)``:
 
 - the env is seeded once, at its first reset, with ``seeds.env``; later
   resets are unseeded; ``task.max_episode_steps`` truncates as in
   :func:`suite.rollout.train`;
-- the algorithm stream ``seeds.algorithm`` is member k's ``rngs[k]``: the
-  batched class draws from it what the unbatched class draws from its
-  ``rng``, in the same order (for SAC, :func:`algos.batched_sac.sac_member_streams`:
-  the network seed, so member k's initial weights are bit-equal to the
-  unbatched run's, the action-noise, update-noise and replay-sampling
-  generators; the warm-up's uniform actions come from the stream itself);
+- the algorithm stream ``seeds.algorithm`` is member k's ``rngs[k]``;
 - after the run, the deterministic policy is evaluated on a fresh env seeded
   with ``seeds.evaluation`` for ``task.eval_episodes`` episodes, through
   :func:`suite.rollout.evaluate`.
 
-So during the warm-up (no learning) member k's transitions, records and
-layouts equal the unbatched run's bit for bit. Once learning starts they
-agree to float32 rounding only: the batched products and the fused Adam of
-the learner round differently from SAC's unbatched ones (see
-:mod:`algos.common.ensemble`, "Numerics"), and a trajectory may drift from
-the unbatched one as those differences grow. Members never mix: member k's
-run does not depend on the other members' seeds, data or results (tested
-bit for bit).
+Members never mix, so member k's records are bit-identical in a batch of one
+or of any K, beside any other seeds (tested for every batched algorithm).
 
 **Lockstep.** Every loop iteration steps each unfinished member's env once,
 then calls the batched ``update``. Since all members start together and
@@ -40,7 +29,7 @@ each steps once per iteration, an unfinished member's env-step count is the
 iteration count, so a schedule in env steps (SAC's: uniform actions for
 ``warmup_steps`` steps, then ``gradient_steps`` gradient steps every
 ``update_every`` env steps once the buffer holds a batch) is the same for
-all of them: each member learns exactly when its unbatched run would.
+all of them: each member learns exactly when it would alone.
 
 **Finished members.** A member that has completed its episode budget stops
 stepping and learning. The ensemble keeps computing it (for SAC its slot is fed
@@ -55,17 +44,19 @@ different steps). Shrinking the ensemble instead would need slicing every
 stacked tensor and Adam state.
 
 **Per-episode diagnostics** are those of :func:`suite.rollout.train`: per
-member, the mean over the updates in that episode of what the unbatched
-``update()`` would return.
+member, the mean over the updates in that episode of what ``update`` returned.
 
 **Checkpoints.** With ``options.checkpoint_dir`` a batch saves itself about
 every ``options.checkpoint_every`` episodes per member (when the members
 have finished K times that many episodes since the last save), between two
 lockstep steps. Members are mid-episode then, so the checkpoint holds each
-member's env itself (pickled; envs that cannot be pickled cannot batch with
-checkpoints, see :func:`env_snapshots_supported`), its episode in progress,
-its records so far, and the batched algorithm's ``state_dict``. A resumed
-batch continues to the result the uninterrupted batch reaches.
+member's env itself (pickled), its episode in progress, its records so far,
+and the algorithm's ``state_dict``. An env that cannot be pickled
+(:func:`env_snapshots_supported`) is saved by its generator's state instead,
+which holds all of it only between episodes: a batch of one of it saves just
+after a reset (the planner runs such tasks one seed per batch while
+checkpoints are on). A resumed batch continues to the result the
+uninterrupted batch reaches.
 """
 
 from __future__ import annotations
@@ -82,12 +73,29 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from algos.common.ensemble import keep_freed_memory
 from suite.checkpoints import CheckpointDir
 from suite.errors import SuiteError
+from suite.memory import keep_freed_memory
 from suite.registry import ALGORITHMS, TASKS
-from suite.rollout import EpisodeTally, check_action, evaluate, step_cost
-from suite.runner import Job, JobResult, ResolvedJob, RunOptions, make_env, resolve
+from suite.rollout import (
+    EpisodeTally,
+    TrainResult,
+    check_action,
+    env_rng_state,
+    evaluate,
+    set_env_rng_state,
+    step_cost,
+)
+from suite.runner import (
+    Job,
+    JobResult,
+    ResolvedJob,
+    RunOptions,
+    make_env,
+    require_pinned_numerics,
+    resolve,
+    state_checksum,
+)
 from suite.seeding import RunSeeds, run_seeds
 from suite.types import EpisodeRecord, SeedBatchedAlgorithm, TaskSpec, Transition
 
@@ -97,8 +105,9 @@ BatchedEpisodeCallback = Callable[[Job, EpisodeRecord, dict[str, float], float],
 
 
 def seed_batched_class(algorithm_id: str) -> type | None:
-    """The algorithm's seed-batched class, or None where it has none."""
-    return ALGORITHMS.get(algorithm_id).load_seed_batched()
+    """The algorithm's class where it has a member axis, or None (an unbatched algorithm)."""
+    entry = ALGORITHMS.get(algorithm_id)
+    return entry.load() if entry.batched else None
 
 
 def seed_batched_algorithms() -> list[str]:
@@ -106,7 +115,7 @@ def seed_batched_algorithms() -> list[str]:
     return [
         entry_id
         for entry_id in ALGORITHMS.ids()
-        if ALGORITHMS.get(entry_id).seed_batched_entry_point is not None
+        if ALGORITHMS.get(entry_id).batched
     ]
 
 
@@ -123,6 +132,11 @@ def env_snapshots_supported(task_id: str) -> bool:
         return False
     finally:
         env.close()
+
+
+def _as_bytes_tensor(value: Any) -> torch.Tensor:
+    """A picklable value as a uint8 tensor (checkpoints hold tensors and plain values)."""
+    return torch.frombuffer(bytearray(pickle.dumps(value)), dtype=torch.uint8)
 
 
 def batch_label(jobs: Sequence[Job]) -> str:
@@ -163,8 +177,8 @@ def check_seed_batch(jobs: Sequence[Job]) -> list[ResolvedJob]:
 class _Member:
     """One seed's part of a batched run: its env and records (the algorithm holds the rest)."""
 
-    job: Job
-    seeds: RunSeeds
+    job: Job | None  # None: trained by train_lockstep, outside any job
+    seeds: RunSeeds | None
     env: gym.Env
     obs: np.ndarray
     episodes: list[EpisodeRecord] = field(default_factory=list)
@@ -175,6 +189,9 @@ class _Member:
     tally: EpisodeTally = field(default_factory=EpisodeTally)  # the episode in progress
     sums: dict[str, float] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    # Checkpoints by episode (an env that cannot be pickled): the env generator's
+    # state before the last reset; None where the env itself is saved.
+    env_rng: dict[str, Any] | None = None
 
     def start_episode(self, obs: np.ndarray) -> None:
         self.obs = obs
@@ -182,7 +199,14 @@ class _Member:
         self.sums, self.counts = {}, {}
 
     def snapshot(self) -> dict[str, Any]:
-        """Everything of this member a checkpoint holds (tensors and plain values only)."""
+        """Everything of this member a checkpoint holds (tensors and plain values only).
+
+        The env itself, pickled; or, for an env that cannot be pickled (a batch of
+        one, saved just after a reset), its generator's state before that reset."""
+        if self.env_rng is not None:
+            env = {"env_rng": _as_bytes_tensor(self.env_rng)}
+        else:
+            env = {"env": _as_bytes_tensor(self.env)}
         return {
             "episodes": [dataclasses.astuple(record) for record in self.episodes],
             "diagnostics": self.diagnostics,
@@ -193,12 +217,19 @@ class _Member:
             "sums": dict(self.sums),
             "counts": dict(self.counts),
             "obs": torch.as_tensor(np.asarray(self.obs)).clone(),
-            "env": torch.frombuffer(bytearray(pickle.dumps(self.env)), dtype=torch.uint8),
+            **env,
         }
 
     def restore(self, saved: dict[str, Any]) -> None:
-        self.env.close()
-        self.env = pickle.loads(saved["env"].numpy().tobytes())
+        if "env_rng" in saved:
+            # The env as it was: built by its seeded first reset, its generator put back
+            # to where it stood before the episode in progress began, then that reset.
+            self.env_rng = pickle.loads(saved["env_rng"].numpy().tobytes())
+            set_env_rng_state(self.env, self.env_rng)
+            self.env.reset()
+        else:
+            self.env.close()
+            self.env = pickle.loads(saved["env"].numpy().tobytes())
         self.episodes = [EpisodeRecord(*values) for values in saved["episodes"]]
         self.diagnostics = list(saved["diagnostics"])
         self.env_steps = int(saved["env_steps"])
@@ -222,11 +253,12 @@ def train_seed_batched(
     training (the members share the process, so these overlap).
     """
     options = options or RunOptions()
+    require_pinned_numerics()
     resolved = check_seed_batch(jobs)
     batched_class = seed_batched_class(resolved[0].job.algorithm)
     # As execute(): one thread, so CPU runs with the same seeds are bit-identical.
     torch.set_num_threads(1)
-    keep_freed_memory()  # algos.common.ensemble: batched steps reuse freed blocks
+    keep_freed_memory()  # batched steps reuse freed blocks
     task, config = resolved[0].task, resolved[0].config
     keys = [item.key for item in resolved]
     checkpoints = (
@@ -234,10 +266,14 @@ def train_seed_batched(
         if options.checkpoint_dir and options.checkpoint_every > 0
         else None
     )
-    if checkpoints is not None and not env_snapshots_supported(task.id):
+    # An env that cannot be pickled is saved by its generator's state, which is all
+    # there is to save only between two episodes: a batch of one checkpoints then.
+    by_episode = checkpoints is not None and not env_snapshots_supported(task.id)
+    if by_episode and len(resolved) > 1:
         raise SuiteError(
             f"{task.id}'s env cannot be pickled, so a seed batch of it cannot checkpoint; "
-            "run it unbatched (--seed-batch 1) or without checkpoints (--checkpoint-every 0)"
+            "run its seeds one per batch (--seed-batch 1) or without checkpoints "
+            "(--checkpoint-every 0)"
         )
     resume = checkpoints.load_batch(keys, options.code_version) if checkpoints else None
     start = time.perf_counter()
@@ -249,6 +285,8 @@ def train_seed_batched(
             members.append(_Member(item.job, member_seeds, env, np.zeros(0)))
             obs, _ = env.reset(seed=member_seeds.env)  # seeded once, as train() does
             members[-1].obs = obs
+            if by_episode:
+                members[-1].env_rng = {}  # set at every later reset
         algorithm: SeedBatchedAlgorithm = batched_class(
             observation_space=members[0].env.observation_space,
             action_space=members[0].env.action_space,
@@ -290,7 +328,7 @@ def train_seed_batched(
             member.env.close()
 
     results = []
-    execution = f"seed-batch of {len(members)}"
+    execution = "single" if len(members) == 1 else f"seed-batch of {len(members)}"
     for k, member in enumerate(members):
         evals: list[EpisodeRecord] = []
         if task.eval_episodes > 0:
@@ -315,9 +353,45 @@ def train_seed_batched(
                 member.env_steps,
                 evals,
                 execution,
+                state_checksum(algorithm.policy(k).state_dict()),
             )
         )
     return results
+
+
+def train_lockstep(
+    envs: Sequence[gym.Env],
+    algorithm: SeedBatchedAlgorithm,
+    *,
+    episodes: int,
+    seeds: Sequence[int],
+    max_episode_steps: int | None = None,
+) -> list[TrainResult]:
+    """The lockstep loop without jobs, store or checkpoints: member k of ``algorithm``
+    trains on ``envs[k]`` (seeded with ``seeds[k]`` at its first reset) for
+    ``episodes`` episodes; one :class:`~suite.rollout.TrainResult` per member.
+    For envs that are not registered tasks (the tests' probe envs) and scripts."""
+    if len(envs) != algorithm.members or len(seeds) != algorithm.members:
+        raise SuiteError(
+            f"{algorithm.members} member(s) need as many envs and seeds, "
+            f"got {len(envs)} and {len(seeds)}"
+        )
+    members = []
+    for env, seed in zip(envs, seeds):
+        obs, _ = env.reset(seed=seed)
+        members.append(_Member(None, None, env, obs))
+    # Only the budget and the truncation of a task are read by the loop.
+    task = TaskSpec(
+        id="lockstep", env_id="", episodes=episodes, max_episode_steps=max_episode_steps
+    )
+    _train_lockstep(
+        members, algorithm, task, None, time.perf_counter(),
+        checkpoint_every=0, on_checkpoint=lambda: None,
+    )
+    return [
+        TrainResult(member.episodes, member.diagnostics, member.env_steps, member.wall_seconds)
+        for member in members
+    ]
 
 
 def _train_lockstep(
@@ -394,6 +468,8 @@ def _train_lockstep(
             if on_episode is not None:
                 on_episode(member.job, record, diagnostics, member.env_steps / max(elapsed, 1e-9))
             if len(member.episodes) < episodes:
+                if member.env_rng is not None:
+                    member.env_rng = env_rng_state(member.env)
                 next_obs, _ = member.env.reset()
                 member.start_episode(next_obs)
             else:

@@ -74,6 +74,7 @@ import gymnasium as gym
 import numpy as np
 
 from suite.errors import SuiteError
+from suite.memory import keep_freed_memory
 from suite.registry import ALGORITHMS, load_entry_point
 from suite.rollout import train
 from suite.runner import Job, code_version, make_env, resolve
@@ -392,14 +393,46 @@ def measure_vector_env(env_id: str, num_worlds: int, budget: Budget) -> list[Row
                 rates, f"world-steps ({num_worlds} per call), autoreset")]
 
 
+class OneMember:
+    """A batched algorithm at K = 1 behind the unbatched protocol (suite.types.Algorithm),
+    so that one timing harness drives every learner. The per-step calls are those of the
+    lockstep loop (act, step, observe, update), so the time is the same work."""
+
+    def __init__(self, batched: Any) -> None:
+        self.batched = batched
+
+    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
+        return self.batched.act(np.asarray(obs, dtype=np.float32)[None], [0])[0]
+
+    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
+        self.batched.observe(0, transition, finished_episodes)
+
+    def update(self) -> dict[str, float]:
+        return self.batched.update([0])[0]
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.batched.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.batched.load_state_dict(state)
+
+
 def build_algorithm(algorithm_id: str) -> tuple[Any, gym.Env, Any]:
-    """(algorithm, env, resolved job) for ``nav2d``, built as ``suite.runner.execute`` does."""
+    """(algorithm, env, resolved job) for ``nav2d``, built as ``suite.runner.execute`` does;
+    a batched algorithm as one member (:class:`OneMember`)."""
     resolved = resolve(Job(BENCH_TASK, algorithm_id, 0))
     env = make_env(resolved.task)
-    algorithm = resolved.algorithm_class(
-        observation_space=env.observation_space, action_space=env.action_space,
-        task=resolved.task, config=resolved.config, rng=run_seeds(0).algorithm,
-    )
+    spaces = {"observation_space": env.observation_space, "action_space": env.action_space}
+    if ALGORITHMS.get(algorithm_id).batched:
+        keep_freed_memory()  # as suite.batched.train_seed_batched
+        algorithm: Any = OneMember(resolved.algorithm_class(
+            **spaces, task=resolved.task, config=resolved.config,
+            rngs=[run_seeds(0).algorithm],
+        ))
+    else:
+        algorithm = resolved.algorithm_class(
+            **spaces, task=resolved.task, config=resolved.config, rng=run_seeds(0).algorithm,
+        )
     return algorithm, env, resolved
 
 

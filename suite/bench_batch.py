@@ -1,7 +1,7 @@
 """`suite bench`'s ``batch`` section: K seeds trained as one batched ensemble against one seed.
 
 For every algorithm with a seed-batched class, each repeat trains one seed
-unbatched (:func:`suite.runner.execute`) and then K seeds (the first of them
+alone (:func:`suite.runner.execute`, a batch of one) and then K seeds (the first of them
 that one) as one seed batch (:func:`suite.batched.train_seed_batched`), the
 same jobs each time, and takes the ratio of the batch's time to the single
 seed's: wall time, and this process's CPU time (both one thread; the CPU
@@ -37,7 +37,7 @@ def batch_ids() -> list[str]:
     return [
         entry_id
         for entry_id in ALGORITHMS.ids()
-        if ALGORITHMS.get(entry_id).seed_batched_entry_point is not None
+        if ALGORITHMS.get(entry_id).batched
     ]
 
 

@@ -161,9 +161,9 @@ def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, fl
     """One update of a seed batch (K = ``budget.batch_members``) against its floor."""
     import numpy as np
 
-    from algos.common.ensemble import keep_freed_memory
     from suite.batched import seed_batched_class
     from suite.bench import BENCH_TASK, Row
+    from suite.memory import keep_freed_memory
     from suite.runner import Job, make_env, resolve
     from suite.seeding import run_seeds
     from suite.types import Transition

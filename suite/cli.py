@@ -175,7 +175,7 @@ def command_list() -> None:
     print("\nAlgorithms (variants):")
     for entry in ALGORITHMS:
         print(f"  {entry.id:<14} {entry.description}")
-        batched = "; seeds batch (--seed-batch)" if entry.seed_batched_entry_point else ""
+        batched = "; seeds batch (--seed-batch)" if entry.batched else ""
         print(f"  {'':<14} variants: {', '.join(entry.variant_names())}{batched}")
     print("\nProtocols (suite run --protocol P):")
     for protocol in PROTOCOLS:

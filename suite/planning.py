@@ -43,7 +43,7 @@ def plan_units(
     known_cost: CostLookup | None = None,
     saved_batch: Callable[[ResolvedJob], str | None] | None = None,
 ) -> tuple[list[Unit], list[str]]:
-    """The units to run, longest first, and notes for the user (jobs left unbatched and why).
+    """The units to run, longest first, and notes for the user (jobs run one seed per batch, and why).
 
     ``saved_batch`` names the checkpointed seed batch a job belongs to (or None)."""
     notes: list[str] = []
@@ -63,8 +63,9 @@ def plan_units(
             singles.append(item)
     for task in sorted(refused_tasks):
         notes.append(
-            f"{task}: not seed-batched, since its env cannot be pickled for a batch's "
-            "checkpoints (--checkpoint-every 0 batches it, without checkpoints)"
+            f"{task}: one seed per batch (the same numbers, more time), since its env "
+            "cannot be pickled for a batch's checkpoints (--checkpoint-every 0 batches it, "
+            "without checkpoints)"
         )
 
     batches: list[list[ResolvedJob]] = []

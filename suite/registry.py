@@ -39,9 +39,13 @@ class AlgorithmEntry:
     entry_point: str
     description: str
     variants: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-    # The class that trains several seeds of it as one batched ensemble
-    # (suite.types.SeedBatchedAlgorithm), or None where there is none.
-    seed_batched_entry_point: str | None = None
+    # True: the class has a member axis (suite.types.SeedBatchedAlgorithm) and every
+    # run of it, one seed (K = 1) or several, trains in suite.batched's lockstep loop.
+    # False: an unbatched suite.types.Algorithm, trained by suite.rollout.train.
+    batched: bool = False
+    # The config class, where it is not the algorithm class's own Config (one class
+    # registered under two ids with different defaults).
+    config_entry_point: str | None = None
     # Its training time per episode relative to SAC's, as measured: only a hint for
     # ordering a grid's work where the results store has no runs of it yet.
     relative_cost: float = 1.0
@@ -49,10 +53,10 @@ class AlgorithmEntry:
     def load(self) -> type:
         return load_entry_point(self.entry_point)
 
-    def load_seed_batched(self) -> type | None:
-        if self.seed_batched_entry_point is None:
-            return None
-        return load_entry_point(self.seed_batched_entry_point)
+    def load_config(self) -> type:
+        if self.config_entry_point is not None:
+            return load_entry_point(self.config_entry_point)
+        return self.load().Config
 
     def variant_overrides(self, variant: str) -> Mapping[str, Any]:
         if variant == DEFAULT_VARIANT:
@@ -125,14 +129,16 @@ def register_algorithm(
     *,
     description: str,
     variants: Mapping[str, Mapping[str, Any]] | None = None,
-    seed_batched: str | None = None,
+    batched: bool = False,
+    config: str | None = None,
     relative_cost: float = 1.0,
 ) -> None:
     variants = dict(variants or {})
     if DEFAULT_VARIANT in variants:
         raise SuiteError(f"variant name {DEFAULT_VARIANT!r} is reserved (it means no overrides)")
     ALGORITHMS.register(
-        algorithm_id, AlgorithmEntry(
-            algorithm_id, entry_point, description, variants, seed_batched, relative_cost
-        )
+        algorithm_id,
+        AlgorithmEntry(
+            algorithm_id, entry_point, description, variants, batched, config, relative_cost
+        ),
     )

@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 
 from suite.config import build_config, config_hash, config_to_dict
-from suite.errors import ConfigError
+from suite.errors import ConfigError, SuiteError
 from suite.registry import ALGORITHMS, DEFAULT_VARIANT, TASKS
 from suite.rollout import EpisodeCallback, TrainState, evaluate, train
 from suite.seeding import run_seeds
@@ -57,8 +57,10 @@ class JobResult:
     wall_seconds: float = 0.0
     env_steps: int = 0
     evals: list[EpisodeRecord] = field(default_factory=list)  # held-out, deterministic policy
-    # How it ran: "single" (suite.runner.execute) or "seed-batch of K" (suite.batched).
+    # How it ran: "single" (one seed) or "seed-batch of K" (suite.batched).
     execution: str = "single"
+    # sha256 of the final policy's parameters (state_checksum): what the golden runs pin.
+    final_checksum: str = ""
 
 
 def resolve(job: Job) -> ResolvedJob:
@@ -71,7 +73,7 @@ def resolve(job: Job) -> ResolvedJob:
     entry = ALGORITHMS.get(job.algorithm)
     overrides = {**entry.variant_overrides(job.variant), **dict(job.overrides)}
     algorithm_class = entry.load()
-    config = build_config(algorithm_class.Config, overrides)
+    config = build_config(entry.load_config(), overrides)
     fingerprint = config_hash({"config": config_to_dict(config), "task": task_to_dict(task)})
     key = RunKey(job.task, job.algorithm, job.variant, fingerprint, job.seed)
     return ResolvedJob(job, task, algorithm_class, config, key)
@@ -105,10 +107,20 @@ def execute(
     ``options.checkpoint_every`` episodes and, started again, resumes from its
     last checkpoint to the result it would have reached uninterrupted.
     """
+    if ALGORITHMS.get(job.algorithm).batched:
+        # Off-policy algorithms have one implementation, with a member axis: one
+        # seed is a batch of one, trained by the one lockstep loop.
+        from suite.batched import train_seed_batched
+
+        relay = None if on_episode is None else (
+            lambda _job, record, diagnostics, rate: on_episode(record, diagnostics, rate)
+        )
+        return train_seed_batched([job], relay, options)[0]
     import torch
 
     from suite.checkpoints import CheckpointDir
 
+    require_pinned_numerics()
     # One thread per job: jobs run in parallel across cores, and CPU runs with
     # the same seed are bit-identical.
     torch.set_num_threads(1)
@@ -165,12 +177,65 @@ def execute(
         finally:
             eval_env.close()
     return JobResult(
-        job, result.episodes, result.diagnostics, result.wall_seconds, result.total_steps, evals
+        job, result.episodes, result.diagnostics, result.wall_seconds, result.total_steps, evals,
+        final_checksum=state_checksum(algorithm.state_dict()),
     )
 
 
+def state_checksum(state: Any) -> str:
+    """sha256 of a (nested) state dict: every tensor's dtype, shape and bytes, and every
+    plain value's repr, in order. Equal checksums: bit-equal states."""
+    import hashlib
+
+    import numpy as np
+    import torch
+
+    digest = hashlib.sha256()
+
+    def visit(value: Any) -> None:
+        if isinstance(value, torch.Tensor):
+            value = value.detach().contiguous().numpy()
+        if isinstance(value, np.ndarray):
+            digest.update(f"{value.dtype}{value.shape}".encode())
+            digest.update(np.ascontiguousarray(value).tobytes())
+        elif isinstance(value, dict):
+            for key in value:
+                digest.update(repr(key).encode())
+                visit(value[key])
+        elif isinstance(value, (list, tuple)):
+            for item in value:
+                visit(item)
+        else:
+            digest.update(repr(value).encode())
+
+    visit(state)
+    return digest.hexdigest()
+
+
+def require_pinned_numerics() -> None:
+    """Refuse to train where this process does not compute with the pinned kernels
+    (suite.numerics): its numbers would depend on the CPU, not on the run key."""
+    from suite.numerics import check_pinned
+
+    problem = check_pinned()
+    if problem:
+        raise SuiteError(
+            f"this process does not compute with the suite's pinned numerics: {problem}. "
+            "Import suite before numpy and torch (or start Python with the variables of "
+            "suite.numerics.PINNED_ENVIRONMENT set), or set SUITE_NUMERICS=native to train "
+            "with this CPU's own kernels (numbers then depend on the CPU)"
+        )
+
+
 def code_version() -> str:
-    """The git commit of the suite (with +dirty), or the package version outside git."""
+    """The git commit of the suite (with +dirty), or the package version outside git;
+    with +native-numerics where numerics are not pinned (suite.numerics)."""
+    from suite.numerics import numerics_tag
+
+    return _source_version() + numerics_tag()
+
+
+def _source_version() -> str:
     root = Path(__file__).resolve().parent.parent
     try:
         commit = subprocess.run(

@@ -102,15 +102,17 @@ class Algorithm(Protocol):
 @runtime_checkable
 class SeedBatchedAlgorithm(Protocol):
     """K runs of one algorithm that differ only in their seed, trained in lockstep
-    by :func:`suite.batched.train_seed_batched` as one batched ensemble. Built as
+    by :func:`suite.batched.train_seed_batched` as one batched ensemble; one run
+    alone is K = 1. Built as
 
         cls(observation_space=..., action_space=..., task=..., config=..., rngs=[...])
 
-    with ``rngs[k]`` member k's algorithm stream (``run_seeds(seed_k).algorithm``).
-    Member k draws from it what the unbatched class draws from ``rng``, in the
-    same order, so its initial networks, warm-up actions and random streams are
-    those of the unbatched run with seed k. Member index k is the position in
-    ``rngs``; ``members`` is K.
+    with ``rngs[k]`` member k's algorithm stream (``run_seeds(seed_k).algorithm``),
+    from which member k draws everything random (its initial networks, warm-up
+    actions, noise and replay sampling). Member index k is the position in
+    ``rngs``; ``members`` is K. Nothing may cross members (no reduction over the
+    member axis, elementwise optimisers), so member k's run is the same bit for
+    bit whichever and however many seeds share its batch.
 
     All members start together and step together, so every active member has
     taken the same number of env steps and is due the same updates; a member
@@ -123,18 +125,18 @@ class SeedBatchedAlgorithm(Protocol):
     def act(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
         """(K, obs_dim) observations -> (K, act_dim) env actions; only the rows of
         ``active`` members count (the others are zeros in, anything out). Member k
-        draws what the unbatched ``act(obs[k])`` draws, from its own streams."""
+        draws from its own streams only."""
         ...
 
     def observe(
         self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
     ) -> None:
-        """As the unbatched ``observe``, for one member."""
+        """Member ``member``'s transition, with the episodes that just ended."""
         ...
 
     def update(self, active: list[int]) -> list[dict[str, float]]:
-        """Take the updates due; one dict per member (K), each what the unbatched
-        ``update()`` would return ({} for inactive members or when none was due)."""
+        """Take the updates due; one dict of diagnostics per member (K) ({} for
+        inactive members or when none was due)."""
         ...
 
     def finish(self, member: int) -> None:
@@ -142,8 +144,8 @@ class SeedBatchedAlgorithm(Protocol):
         ...
 
     def policy(self, member: int) -> Algorithm:
-        """A finished member's final policy as an unbatched algorithm that acts as the
-        unbatched ``act(obs, deterministic=True)`` does (for held-out evaluation)."""
+        """A finished member's final policy as an unbatched :class:`Algorithm` that acts
+        deterministically (``act(obs, deterministic=True)``; for held-out evaluation)."""
         ...
 
     def state_dict(self) -> dict[str, Any]: ...

@@ -1,77 +1,50 @@
-"""Seed-batched ensembles of the SAC family's networks (SPEC 4.1-4.3, 4.6).
+"""Networks with a member axis, for the SAC family (SPEC 4.1-4.3, 4.6).
 
-K seeds of one off-policy algorithm train in one process when every network
-carries a leading *member* axis: member k's weights are slice k of stacked
-tensors, and one batched matrix product (``torch.baddbmm``) does the work of
-K small ones. Shapes: K = members (seeds), B = batch, H = Q heads per member.
+Every off-policy learner's networks carry a leading *member* axis: member k's
+weights are slice k of stacked tensors, and one batched matrix product
+(``torch.baddbmm``) does the work of K small ones; one seed is K = 1.
+Shapes: K = members (seeds), B = batch, H = Q heads per member.
 
     BatchedLinear                  weight (M, in, out), bias (M, 1, out); x (M, B, in) -> (M, B, out)
     BatchedMLP                     a stack of BatchedLinear with activations, same shapes
     BatchedSquashedGaussianActor   obs (K, B, obs_dim) -> mean, log_std (K, B, act_dim)
     BatchedQEnsemble               obs (K, B, obs_dim), action (K, B, act_dim) -> Q (K, H, B)
 
-The H heads of a member (2 for SAC's twin Q, 4 for DS-AHP-SAC's navigation
-and safety twins) are fused into one ``BatchedMLP`` of M = K * H members, so
-a forward pass is three batched products whatever H is. On CPU this is
-neutral, not a gain: the products are compute-bound at these sizes, and one
-``BatchedMLP`` per head measured 2-3 % faster for the critics' share of a step
-(K = 5, B = 256, [64, 64]: 3.9 vs 4.0 ms at H = 2, 7.7 vs 7.8 ms at H = 4;
-two H = 2 ensembles for DS-AHP-SAC: 7.9 ms). The fused layout is kept for
-one code path over any H and for devices where launches dominate. The
-actor's mean and log-std heads are fused into one product of width
-2 * act_dim.
+The H heads of a member (2 for SAC's twin Q, 4 for DS-AHP-SAC's two twins) are
+fused into one ``BatchedMLP`` of M = K * H members: three batched products
+whatever H is, one code path over any H.
 
 **Independence.** Nothing mixes members: every product, activation and
-reduction acts within a member, and the losses of :mod:`algos.batched_sac`
-are sums over members of per-member means, so d(sum_j L_j)/d theta_k =
-dL_k/d theta_k exactly: member k gets no gradient from any other member.
+reduction acts within a member, and the losses are sums over members of
+per-member means, so member k gets no gradient from any other member, and its
+run is the same bit for bit whichever seeds share its batch.
 
-**Optimisers.** One ``torch.optim.Adam`` over the stacked tensors keeps each
-member's state separate: Adam's moments, bias correction and update are
-elementwise, so entry (k, i, j) of a stacked weight sees only its own
-gradient history. Its options keep that property: ``weight_decay`` (L2 into
-the gradient, or AdamW's decoupled form) and ``amsgrad`` are elementwise too.
-What *would* couple members, and must not be used on stacked tensors: global
-gradient-norm clipping (``clip_grad_norm_`` takes one norm over all members),
-loss-driven schedulers (``ReduceLROnPlateau`` on a summed loss), and anything
-that skips a step for the whole tensor (Adam skips a parameter whose ``.grad``
-is None; a member whose loss does not reach a parameter gets a zero gradient
-instead, which still advances its moments and its step count). The step
-count is shared, which is exact because all members step together.
+**Optimisers.** One Adam over the stacked tensors is K independent Adams (its
+moments and update are elementwise; the step count is shared, which is exact
+because all members step together); :func:`member_adam` is torch's
+single-tensor Adam, whose rounding does not depend on the tensor's size (the
+fused kernel rounds its vector tail differently, which made a member depend
+on K). What would couple members, and must not be used on stacked tensors:
+global gradient-norm clipping, loss-driven schedulers, skipping a step for a
+whole tensor.
 
-**Initialisation.** ``nn.Linear`` draws from torch's global generator, so an
-unbatched algorithm builds its networks inside :func:`torch_seeded` (network
-seed drawn from its rng). :func:`build_members` runs the same builder under
-each member's seed, and the ``from_*`` constructors stack the results, so
-member k starts from exactly (bit for bit) the weights of the unbatched run
-with member k's seed; ``member_*`` methods give member k back as the
-unbatched module (for checkpoints, evaluation and tests).
+**Initialisation.** ``nn.Linear`` draws from torch's global generator, so
+:func:`build_members` runs a builder of plain (unbatched) modules under each
+member's network seed (:func:`torch_seeded`) and the ``from_*`` constructors
+stack the results; ``member_*`` methods give member k back as a plain module
+(for checkpoints, evaluation and tests).
 
-**Numerics.** On CPU (torch 2.13, one thread, this machine's MKL) member k's
-actor outputs and every hidden layer are bit-equal to the unbatched module's
-with the same weights: ``baddbmm`` runs each member through the same GEMM as
-``nn.Linear``'s ``addmm``. A Q network's last layer (one output) is not:
-``addmm`` with one column goes to a matrix-vector kernel, so Q values agree
-to rounding (about 6e-8). Gradients and Adam steps agree to float32
-rounding (allclose, about 4e-8 in the weights after 20 SAC steps), not bit
-for bit. The tests assert allclose only, as BLAS kernels vary by CPU.
+**Target updates.** :func:`polyak_update_` is one ``torch._foreach_mul_`` and one
+``torch._foreach_add_`` over all stacked tensors: the arithmetic of
+:func:`algos.common.networks.soft_update`, in two calls.
 
-**Target updates.** A target is ``networks.target_copy(ensemble)``;
-:func:`polyak_update_` is one ``torch._foreach_mul_`` and
-one ``torch._foreach_add_`` over all stacked tensors: the same arithmetic as
-:func:`algos.common.networks.soft_update` (so bit-equal to it per member), in
-two calls instead of two per parameter.
-
-**Memory.** Activations of a batched step are 0.3-1.3 MB each; glibc maps
-and unmaps blocks that size afresh, which page-faults every step. A batched
-run should call :func:`keep_freed_memory` once per process (measured: a K = 5
-SAC step 9.2 -> 8.3 ms CPU; no effect on an unbatched step).
+A training process should call :func:`suite.memory.keep_freed_memory` once: a
+batched step's activations are large enough that glibc would map them afresh
+every step.
 """
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import functools
 import itertools
 from collections.abc import Callable, Iterable, Sequence
@@ -665,44 +638,3 @@ def member_adam(params, **settings) -> torch.optim.Adam:
     K = 4 test: 12 of 40 000 element updates differed).
     """
     return torch.optim.Adam(params, foreach=False, **settings)
-
-
-# glibc's mallopt parameters (malloc.h).
-_M_TRIM_THRESHOLD = -1
-_M_TOP_PAD = -2
-_M_MMAP_THRESHOLD = -3
-
-
-def keep_freed_memory(threshold_bytes: int = 16 * 2**20) -> bool:
-    """Ask glibc's malloc to keep freed blocks below ``threshold_bytes`` for reuse.
-
-    Why: a batched step allocates and frees activations of about 0.3-1.3 MB
-    (K * B * width floats) dozens of times. glibc serves blocks that large
-    with fresh ``mmap`` pages (or trims them off the heap top when freed), so
-    every step page-faults them in again: measured about 1000 minor faults
-    and 1.3 ms of system time in a 10 ms K = 5 SAC step on CPU. With the mmap
-    and trim thresholds raised, freed blocks are reused and the faults vanish.
-
-    Process-wide and idempotent; costs resident memory up to what the step
-    peaks at (a few MB here). Not higher: blocks below the threshold come off
-    the heap and are zeroed at once, so replay arrays below it are resident
-    from the start instead of as they fill (at 64 MB a K = 5 DS-AHP-SAC batch
-    held 930 MB at construction; at 16 MB, 160 MB; the largest activation of
-    a batched step, CVPO's K x B x samples x 64 floats at K = 5, is 10.5 MB). Same effect as the environment variables
-    ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` / ``MALLOC_TOP_PAD_``.
-    Returns False (and does nothing) where the C library is not glibc.
-    """
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    threshold = int(threshold_bytes)
-    return bool(
-        mallopt(_M_MMAP_THRESHOLD, threshold)
-        and mallopt(_M_TRIM_THRESHOLD, 2 * threshold)
-        and mallopt(_M_TOP_PAD, threshold)
-    )

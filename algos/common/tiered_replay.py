@@ -364,8 +364,8 @@ class TieredReplay:
     def draw_indices(
         self, batch_size: int, rng: np.random.Generator, *, progress: float
     ) -> tuple[np.ndarray, list[np.ndarray | None]]:
-        """The draws of :meth:`sample`, without its gather (seed-batched learners gather
-        many members' rows into one stacked batch themselves).
+        """The draws of :meth:`sample`, without its gather (DS-AHP-SAC gathers every
+        member's rows into one stacked batch with :meth:`gather_into`).
 
         Recomputes W every ``weight_interval``-th draw (the first included) at
         ``progress``, counts the draw, then draws from ``rng``, in this order, the
@@ -383,6 +383,56 @@ class TieredReplay:
             for buffer, count in zip(self.buffers, counts, strict=True)
         ]
         return counts, indices
+
+    def gather_into(
+        self,
+        counts: np.ndarray,
+        indices: Sequence[np.ndarray | None],
+        out: dict[str, np.ndarray],
+    ) -> None:
+        """Write the rows of a :meth:`draw_indices` draw, tier by tier, into ``out``.
+
+        ``out`` maps a Transition's field names (any subset) to (B, ...) float32
+        arrays, e.g. one member's slot of a stacked batch; the episode-end flags
+        become 0.0 / 1.0 as in ``gather_batch``. The rows are those
+        :meth:`sample` would gather, in its order; ``np.take`` writes them in
+        place, so no per-draw batch is built.
+        """
+        start = 0
+        for buffer, count, rows in zip(self.buffers, counts, indices, strict=True):
+            if rows is None:
+                continue
+            end = start + int(count)
+            for name, array in out.items():
+                source, target = getattr(buffer, name), array[start:end]
+                if source.dtype == target.dtype:
+                    np.take(source, rows, axis=0, out=target, mode="clip")  # rows are in range
+                else:
+                    target[...] = source[rows]  # bool flags -> float32
+            start = end
+
+    def update_td_errors_by_counts(self, counts: np.ndarray, td_errors: np.ndarray) -> None:
+        """:meth:`update_td_errors` for a draw's rows, which come tier by tier in ``counts``' order.
+
+        Each tier's rows are one slice: the same elements, in the same order, as
+        ``update_td_errors``' boolean selection, hence the same float64 means and
+        EMA steps bit for bit, without its ``np.unique`` and masks. ``counts``
+        (4,), ``td_errors`` (B,).
+        """
+        td_errors = np.abs(np.asarray(td_errors, dtype=np.float64))
+        start = 0
+        for tier, count in enumerate(counts):
+            if count == 0:
+                continue
+            end = start + int(count)
+            # np.mean is this sum (pairwise, float64) over the count, without its wrapper.
+            batch_mean = float(td_errors[start:end].sum()) / int(count)
+            if self.td_sampled[tier]:
+                self.td_ema[tier] += self.td_ema_rate * (batch_mean - self.td_ema[tier])
+            else:
+                self.td_ema[tier] = batch_mean
+                self.td_sampled[tier] = True
+            start = end
 
     def update_td_errors(self, tiers: np.ndarray, td_errors: np.ndarray) -> None:
         """Move each sampled tier's EMA towards the mean |TD error| of its rows; (B,) each."""

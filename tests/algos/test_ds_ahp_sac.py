@@ -1,11 +1,18 @@
 """DS-AHP-SAC (SPEC 4.2) and its ablations: schedules, the loss maths by hand, gradient flow,
-learning on probe envs, smoke and determinism on SafeNav2D, checkpoints, config validation."""
+tiered sampling into the stacked batch, learning on probe envs, smoke and determinism on
+SafeNav2D, the member axis (members never mix; a member's run does not depend on K),
+checkpoints, finished members, config validation and registration.
+
+Single runs are K = 1, trained through the suite's lockstep loop (:func:`train_lockstep`).
+"""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import io
 import math
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -17,6 +24,7 @@ from algos.common.ahp import ahp_weights
 from algos.common.buffers import ReplayBuffer
 from algos.common.lagrange import LagrangeMultiplier, lagrange_update
 from algos.common.networks import frozen_parameters
+from algos.common.sac_family import MemberBatch, aggregate_twin
 from algos.common.schedules import (
     beta_weights,
     check_beta_schedule,
@@ -25,25 +33,33 @@ from algos.common.schedules import (
 )
 from algos.ds_ahp_sac import (
     DSAHPSAC,
+    NAVIGATION_HEADS,
+    SAFETY_HEADS,
     DSAHPSACConfig,
-    aggregate_twin,
+    DSAHPSACLearner,
     dual_stream_actor_loss,
     dual_stream_critic_loss,
+    make_tiered_replay,
     navigation_target,
     penalised_reward,
     safety_target,
+    single_stream_actor_loss,
+    td_errors,
+    twin_absolute_error,
     twin_mse,
 )
-from algos.sac import actor_loss
+from suite.batched import train_lockstep
 from suite.config import build_config
-from suite.errors import ConfigError
+from suite.errors import ConfigError, SuiteError
 from suite.registry import ALGORITHMS
-from suite.rollout import train
-from suite.types import TaskSpec, Transition
-from tests.algos.test_sac import _assert_states_equal
+from suite.rollout import EpisodeTally
+from suite.types import SeedBatchedAlgorithm, TaskSpec, Transition
 from tests.probe_envs import ChainEnv, TradeoffBanditEnv
+from tests.states import assert_states_equal
+from tests.tiny import TINY as TINY_SETTINGS
 
 TASK = TaskSpec(id="probe", env_id="probe", episodes=100)
+EPS = float(np.finfo(np.float32).eps)
 
 FAST = {
     "actor_hidden": (32, 32),
@@ -85,45 +101,115 @@ DIAGNOSTIC_KEYS = {
 SAFETY_KEYS = {"safe_critic_loss", "q_safe_mean"}
 
 
-def _agent(env: gym.Env, seed: int = 0, task: TaskSpec = TASK, **overrides) -> DSAHPSAC:
-    return DSAHPSAC(
-        observation_space=env.observation_space,
-        action_space=env.action_space,
-        task=task,
-        config=DSAHPSACConfig(**{**FAST, **overrides}),
-        rng=np.random.default_rng(seed),
-    )
+class RandomLengthEnv(gym.Env):
+    """Episodes of 3-30 steps, the length drawn at reset from ``np_random``; observations
+    uniform in [-1, 1]^3 whatever the actions; reward -|a - obs[:2]|^2, cost max(0, a_0).
+    Members on it finish their episode budgets at different steps."""
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        self._obs = np.zeros(3, dtype=np.float32)
+        self._length = self._steps = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._length = int(self.np_random.integers(3, 31))
+        self._steps = 0
+        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
+        return self._obs.copy(), {}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        reward = -float(np.sum((action - self._obs[:2]) ** 2))
+        cost = max(0.0, float(action[0]))
+        self._steps += 1
+        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
+        return self._obs.copy(), reward, False, self._steps >= self._length, {"cost": cost}
+
+
+RANDOM_LENGTH = TaskSpec(id="random-length", env_id="random-length", episodes=12)
+SMALL = dict(TINY_SETTINGS["ds-ahp-sac"])  # the suite's tiny DS-AHP-SAC settings
 
 
 def _variant_overrides(variant: str) -> dict:
     return dict(ALGORITHMS.get("ds-ahp-sac").variant_overrides(variant))
 
 
-def _fill(agent: DSAHPSAC, count: int, seed: int = 0) -> None:
-    """Observe ``count`` random transitions of a 1-D probe (no updates taken)."""
+def _small_config(variant: str = "default", **extra) -> DSAHPSACConfig:
+    return build_config(DSAHPSACConfig, {**_variant_overrides(variant), **SMALL, **extra})
+
+
+def _algorithm(
+    env: gym.Env, seeds=(0,), task: TaskSpec = TASK, config: DSAHPSACConfig | None = None,
+    **overrides,
+) -> DSAHPSAC:
+    return DSAHPSAC(
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        task=task,
+        config=config if config is not None else DSAHPSACConfig(**{**FAST, **overrides}),
+        rngs=[np.random.default_rng(seed) for seed in seeds],
+    )
+
+
+def _train(env: gym.Env, algorithm: DSAHPSAC, episodes: int, seed: int = 0, **kwargs):
+    """One member on one env (K = 1), through the suite's lockstep loop."""
+    return train_lockstep([env], algorithm, episodes=episodes, seeds=[seed], **kwargs)[0]
+
+
+def _train_random_length(algorithm: DSAHPSAC, seeds):
+    """Member k on its own RandomLengthEnv, seeded with ``seeds[k]``."""
+    members_envs = [RandomLengthEnv() for _ in seeds]
+    return train_lockstep(members_envs, algorithm, episodes=RANDOM_LENGTH.episodes, seeds=list(seeds))
+
+
+def _new_budget(algorithm: DSAHPSAC) -> None:
+    """The lockstep loop finishes a member at the end of its budget; training it again
+    (a second budget on a fresh env) needs it unfinished."""
+    for state in algorithm.member_states:
+        state.finished = False
+
+
+def _fill(algorithm: DSAHPSAC, count: int, seed: int = 0, member: int = 0) -> None:
+    """Store ``count`` random transitions in a member's replay (no updates taken)."""
     rng = np.random.default_rng(seed)
     for _ in range(count):
-        obs = rng.uniform(-1, 1, size=agent.obs_dim).astype(np.float32)
-        action = rng.uniform(-1, 1, size=agent.act_dim).astype(np.float32)
-        transition = Transition(
-            obs,
-            action,
-            float(rng.normal()),
-            float(rng.uniform() < 0.4) * rng.uniform(),
-            rng.uniform(-1, 1, size=agent.obs_dim).astype(np.float32),
-            bool(rng.uniform() < 0.1),
-            False,
+        algorithm.member_states[member].replay.add(
+            Transition(
+                rng.uniform(-1, 1, algorithm.obs_dim).astype(np.float32),
+                rng.uniform(-1, 1, algorithm.act_dim).astype(np.float32),
+                float(rng.normal()),
+                float(rng.uniform() < 0.4) * float(rng.uniform()),
+                rng.uniform(-1, 1, algorithm.obs_dim).astype(np.float32),
+                bool(rng.uniform() < 0.1),
+                bool(rng.uniform() < 0.05),
+            )
         )
-        agent.replay.add(transition)
 
 
-def _mean_q(critic, obs: np.ndarray, act_dim: int, samples: int = 64) -> float:
+def _stacked_draw(algorithm: DSAHPSAC) -> tuple[MemberBatch, torch.Tensor]:
+    """A K = 1 tiered mini-batch from member 0's replay, and noise for its samples."""
+    drawn = algorithm.member_states[0].replay.sample(
+        algorithm.config.batch_size, np.random.default_rng(0), progress=0.0
+    )
+    noise = torch.randn(
+        (1, algorithm.config.batch_size, algorithm.act_dim),
+        generator=torch.Generator().manual_seed(1),
+    )
+    return MemberBatch.stack([drawn.batch]), noise
+
+
+def _mean_q(algorithm: DSAHPSAC, heads: slice, obs: np.ndarray, samples: int = 64) -> float:
+    """Member 0's twin ``heads`` at ``obs``, averaged over both heads and uniform actions."""
     generator = torch.Generator().manual_seed(0)
-    obs_batch = torch.as_tensor(np.repeat(obs[None], samples, axis=0))
-    actions = torch.rand((samples, act_dim), generator=generator) * 2.0 - 1.0
+    obs_batch = torch.as_tensor(np.repeat(obs[None, None], samples, axis=1))  # (1, S, obs_dim)
+    actions = torch.rand((1, samples, algorithm.act_dim), generator=generator) * 2.0 - 1.0
     with torch.no_grad():
-        q1, q2 = critic(obs_batch, actions)
-    return float(0.5 * (q1.mean() + q2.mean()))
+        q = algorithm.learner.critic(obs_batch, actions)[0, heads]  # (2, S)
+    return float(0.5 * (q[0].mean() + q[1].mean()))
 
 
 # -- schedules (4.2g, 4.2h) ---------------------------------------------------------------
@@ -158,13 +244,12 @@ def test_lambda_and_beta_schedules(p, lam, betas):
     )
     assert got == pytest.approx(betas) and sum(got) == pytest.approx(1.0)
 
-    # The same through the algorithm: p = episodes completed / task.episodes.
-    env = ChainEnv()
-    agent = _agent(env, task=dataclasses.replace(TASK, episodes=500))
-    agent.episodes_done = round(p * 500)
-    assert agent.progress == pytest.approx(p)
-    assert agent.lam == pytest.approx(lam)
-    assert agent.replay.betas_at(agent.progress) == pytest.approx(betas)
+    # The same through the algorithm: p = a member's episodes completed / task.episodes.
+    algorithm = _algorithm(ChainEnv(), seeds=(0, 1), task=dataclasses.replace(TASK, episodes=500))
+    algorithm.member_states[1].episodes_done = round(p * 500)
+    assert algorithm.progress(1) == pytest.approx(p) and algorithm.progress(0) == 0.0
+    assert algorithm.lam(1) == pytest.approx(lam)
+    assert algorithm.member_states[1].replay.betas_at(algorithm.progress(1)) == pytest.approx(betas)
 
 
 def test_progress_counts_finished_episodes_and_is_clamped():
@@ -172,10 +257,10 @@ def test_progress_counts_finished_episodes_and_is_clamped():
     with pytest.raises(ValueError):
         progress(1, 0)
     env = ChainEnv(length=5)
-    agent = _agent(env, task=dataclasses.replace(TASK, episodes=4), warmup_steps=10_000)
-    train(env, agent, episodes=6, seed=0)
-    assert agent.episodes_done == 6 and agent.progress == 1.0
-    assert agent.lam == 0.7
+    algorithm = _algorithm(env, task=dataclasses.replace(TASK, episodes=4), warmup_steps=10_000)
+    _train(env, algorithm, episodes=6)
+    assert algorithm.member_states[0].episodes_done == 6 and algorithm.progress(0) == 1.0
+    assert algorithm.lam(0) == 0.7
 
 
 def test_curriculum_step_and_validation():
@@ -219,16 +304,18 @@ def test_lagrange_multiplier_ascends_on_violation_and_is_clipped():
 
 def test_no_ds_steps_the_multiplier_on_each_finished_episodes_cost_rate():
     env = ChainEnv(length=5, reward=0.0, cost=0.5)
-    agent = _agent(env, critic="single-stream-lagrangian", warmup_steps=10_000)
-    train(env, agent, episodes=3, seed=0)
+    algorithm = _algorithm(env, critic="single-stream-lagrangian", warmup_steps=10_000)
+    _train(env, algorithm, episodes=3)
     # Three episodes of cost rate 0.5 against the limit 0.30, lr 0.01, from 0.
-    assert agent.multiplier.updates == 3
-    assert agent.lam == pytest.approx(3 * 0.01 * (0.5 - 0.3))
-    assert agent.lam == agent.multiplier.value
+    multiplier = algorithm.member_states[0].multiplier
+    assert multiplier.updates == 3
+    assert algorithm.lam(0) == pytest.approx(3 * 0.01 * (0.5 - 0.3))
+    assert algorithm.lam(0) == multiplier.value
 
-    batch_agent = _agent(env, critic="single-stream-lagrangian", multiplier_cost="batch")
-    train(env, batch_agent, episodes=20, seed=0)  # 100 steps: 37 gradient steps
-    assert batch_agent.multiplier.updates == batch_agent.gradient_updates == 100 - 64 + 1
+    batch_algorithm = _algorithm(env, critic="single-stream-lagrangian", multiplier_cost="batch")
+    _train(env, batch_algorithm, episodes=20)  # 100 steps: 37 gradient steps
+    state = batch_algorithm.member_states[0]
+    assert state.multiplier.updates == state.gradient_updates == 100 - 64 + 1
 
 
 # -- the loss maths, by hand --------------------------------------------------------------
@@ -272,7 +359,7 @@ def test_safety_target_by_hand_with_terminated_and_truncated(aggregation, next_v
         0.3 + 0.9 * next_values[1],  # truncated: bootstraps
         0.0 + 0.9 * next_values[2],
     ]
-    np.testing.assert_allclose(target.numpy(), expected, rtol=1e-6)
+    np.testing.assert_allclose(target.numpy(), expected, rtol=4 * EPS)
 
 
 def test_navigation_target_by_hand_has_the_entropy_term_and_the_safety_target_none():
@@ -286,39 +373,38 @@ def test_navigation_target_by_hand_has_the_entropy_term_and_the_safety_target_no
     np.testing.assert_allclose(
         target.numpy(),
         [1.0, 0.5 + 0.9 * (2.0 - 0.1 * -1.0), -1.0 + 0.9 * (1.0 - 0.1 * 0.5)],
-        rtol=1e-6,
+        rtol=8 * EPS,
     )
-    # Through the algorithm: alpha moves L_nav but leaves L_safe exactly as it was.
-    env = ChainEnv()
-    agent = _agent(env)
-    _fill(agent, 64)
-    drawn = agent.replay.sample(32, np.random.default_rng(0), progress=0.0)
-    state = agent._update_generator.get_state()
-    losses = {}
-    for alpha in (0.0, 10.0):
-        agent._update_generator.set_state(state)
-        losses[alpha] = agent.critic_losses(drawn.batch, alpha=alpha, lam=0.5)
+    # Through the learner: alpha moves L_nav but leaves L_safe exactly as it was.
+    algorithm = _algorithm(ChainEnv())
+    _fill(algorithm, 64)
+    batch, next_noise = _stacked_draw(algorithm)
+    losses = {
+        alpha: algorithm.learner.critic_losses(
+            batch, alpha=torch.tensor([alpha]), lam=torch.tensor([0.5]), next_noise=next_noise
+        )
+        for alpha in (0.0, 10.0)
+    }
     assert torch.equal(losses[0.0].safety, losses[10.0].safety)
     assert not torch.allclose(losses[0.0].navigation, losses[10.0].navigation)
 
 
 def test_critic_loss_is_the_sum_of_the_four_mses():
-    nav_q1, nav_q2, nav_y = (
-        torch.tensor([1.0, 2.0]),
-        torch.tensor([0.0, 0.0]),
-        torch.tensor([1.0, 1.0]),
+    q = torch.tensor(
+        [
+            [1.0, 2.0],  # Q_nav^1
+            [0.0, 0.0],  # Q_nav^2
+            [0.5, 0.0],  # Q_safe^1
+            [1.0, 1.0],  # Q_safe^2
+        ]
     )
-    safe_q1, safe_q2, safe_y = (
-        torch.tensor([0.5, 0.0]),
-        torch.tensor([1.0, 1.0]),
-        torch.tensor([0.0, 0.0]),
-    )
-    total, nav, safe = dual_stream_critic_loss(nav_q1, nav_q2, nav_y, safe_q1, safe_q2, safe_y)
+    nav_y, safe_y = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 0.0])
+    total, nav, safe = dual_stream_critic_loss(q, nav_y, safe_y)
     assert nav.item() == pytest.approx((0 + 1) / 2 + (1 + 1) / 2)
     assert safe.item() == pytest.approx((0.25 + 0) / 2 + (1 + 1) / 2)
     assert total.item() == pytest.approx(nav.item() + safe.item())
     weights = torch.tensor([1.0, 0.5])
-    assert twin_mse(nav_q1, nav_q2, nav_y, weights).item() == pytest.approx(
+    assert twin_mse(q[NAVIGATION_HEADS], nav_y, weights).item() == pytest.approx(
         (0 + 0.5 * 1) / 2 + (1 + 0.5 * 1) / 2
     )
     assert penalised_reward(torch.tensor([1.0]), torch.tensor([0.5]), 0.4).item() == pytest.approx(
@@ -329,16 +415,19 @@ def test_critic_loss_is_the_sum_of_the_four_mses():
 @pytest.mark.parametrize("aggregation", ["min", "mean", "max"])
 def test_actor_loss_by_hand_and_its_gradient_in_the_safety_values(aggregation):
     log_prob = torch.tensor([-1.0, 0.5])
-    nav_q1, nav_q2 = torch.tensor([2.0, 1.0]), torch.tensor([3.0, 0.0])
-    safe_q1 = torch.tensor([0.4, 2.0], requires_grad=True)
-    safe_q2 = torch.tensor([1.0, 1.0], requires_grad=True)
+    nav_q = torch.tensor([[2.0, 1.0], [3.0, 0.0]])
+    safe_q = torch.tensor([[0.4, 2.0], [1.0, 1.0]], requires_grad=True)
     alpha, lam = 0.5, 0.3
     loss = dual_stream_actor_loss(
-        log_prob, nav_q1, nav_q2, safe_q1, safe_q2, alpha=alpha, lam=lam, aggregation=aggregation
+        log_prob, torch.cat([nav_q, safe_q]), alpha=alpha, lam=lam, aggregation=aggregation
     )
     safety = {"min": [0.4, 1.0], "mean": [0.7, 1.5], "max": [1.0, 2.0]}[aggregation]
     by_hand = ((-0.5 - 2.0 + lam * safety[0]) + (0.25 - 0.0 + lam * safety[1])) / 2
     assert loss.item() == pytest.approx(by_hand)
+    # Without the safety term it is SAC's (4.1c) on the navigation twin.
+    assert single_stream_actor_loss(log_prob, nav_q, alpha).item() == pytest.approx(
+        (-0.5 - 2.0 + 0.25 - 0.0) / 2
+    )
     loss.backward()
     # d loss / d Q_safe^i = lam / B times d agg / d Q_safe^i.
     share = {
@@ -346,100 +435,182 @@ def test_actor_loss_by_hand_and_its_gradient_in_the_safety_values(aggregation):
         "mean": ([0.5, 0.5], [0.5, 0.5]),
         "max": ([0.0, 1.0], [1.0, 0.0]),
     }[aggregation]
-    np.testing.assert_allclose(safe_q1.grad.numpy(), np.array(share[0]) * lam / 2, rtol=1e-6)
-    np.testing.assert_allclose(safe_q2.grad.numpy(), np.array(share[1]) * lam / 2, rtol=1e-6)
+    np.testing.assert_allclose(safe_q.grad.numpy(), np.array(share) * lam / 2, rtol=2 * EPS)
 
 
-# -- gradient flow through the algorithm -----------------------------------------------------
+def test_td_errors_by_hand():
+    q = torch.tensor([[1.0, 3.0], [2.0, 2.0], [0.0, 1.0], [1.0, -1.0]])  # nav, nav, safe, safe
+    nav_y, safe_y = torch.tensor([2.0, 2.0]), torch.tensor([0.5, 0.0])
+    assert twin_absolute_error(q[:2], nav_y).tolist() == [0.5, 0.5]
+    assert td_errors(q, nav_y, safe_y).tolist() == [0.5 + 0.5, 0.5 + 1.0]
+    assert td_errors(q[:2], nav_y, None).tolist() == [0.5, 0.5]  # no-ds: |delta| alone
 
 
-def test_each_stream_loss_reaches_only_its_own_parameters():
-    env = ChainEnv()
-    agent = _agent(env)
-    _fill(agent, 64)
-    drawn = agent.replay.sample(32, np.random.default_rng(0), progress=0.0)
-    losses = agent.critic_losses(drawn.batch, alpha=0.2, lam=0.5)
+@pytest.mark.parametrize("aggregation", ["min", "mean", "max"])
+def test_losses_reduce_over_the_last_axis_member_by_member(aggregation):
+    generator = torch.Generator().manual_seed(0)
+    members, batch = 3, 7
+    cost, log_prob, nav_target, weights = (
+        torch.rand(members, batch, generator=generator) for _ in range(4)
+    )
+    done = (torch.rand(members, batch, generator=generator) < 0.3).float()
+    q = torch.randn(members, 4, batch, generator=generator)
+    alpha, lam = torch.tensor([0.1, 0.5, 2.0]), torch.tensor([0.0, 0.3, 0.7])
+    safe = safety_target(cost, done, q[:, 2], q[:, 3], gamma=0.9, aggregation=aggregation)
+    total, nav, safe_loss = dual_stream_critic_loss(q, nav_target, safe, weights)
+    actor = dual_stream_actor_loss(
+        log_prob, q, alpha=alpha[:, None], lam=lam, aggregation=aggregation
+    )
+    td = td_errors(q, nav_target, safe)
+    assert total.shape == actor.shape == (members,) and td.shape == (members, batch)
+    for k in range(members):
+        # The same functions on one member's rows give that member's entries, bit for bit.
+        assert torch.equal(
+            safe[k],
+            safety_target(cost[k], done[k], q[k, 2], q[k, 3], gamma=0.9, aggregation=aggregation),
+        )
+        alone = dual_stream_critic_loss(q[k], nav_target[k], safe[k], weights[k])
+        assert all(torch.equal(a[k], b) for a, b in zip((total, nav, safe_loss), alone))
+        assert torch.equal(
+            actor[k],
+            dual_stream_actor_loss(
+                log_prob[k], q[k], alpha=alpha[k], lam=lam[k], aggregation=aggregation
+            ),
+        )
+        assert torch.equal(td[k], td_errors(q[k], nav_target[k], safe[k]))
+
+
+# -- gradient flow through the learner ------------------------------------------------------
+
+
+def test_each_stream_loss_reaches_only_its_own_heads():
+    algorithm = _algorithm(ChainEnv())
+    learner = algorithm.learner
+    _fill(algorithm, 64)
+    batch, next_noise = _stacked_draw(algorithm)
+    losses = learner.critic_losses(
+        batch, alpha=torch.tensor([0.2]), lam=torch.tensor([0.5]), next_noise=next_noise
+    )
     assert torch.equal(losses.total, losses.navigation + losses.safety)
 
     def gradients_after(loss):
-        for module in (agent.nav_critic, agent.safe_critic, agent.actor):
+        for module in (learner.critic, learner.actor):
             module.zero_grad(set_to_none=True)
-        loss.backward(retain_graph=True)
-        return {
-            name: [parameter.grad for parameter in module.parameters()]
-            for name, module in (
-                ("nav", agent.nav_critic),
-                ("safe", agent.safe_critic),
-                ("actor", agent.actor),
-            )
-        }
+        loss.sum().backward(retain_graph=True)
+        assert all(parameter.grad is None for parameter in learner.actor.parameters())
+        # The fused MLP's leading axis is member * heads + head (K = 1 here).
+        return [parameter.grad for parameter in learner.critic.parameters()]
 
-    nav = gradients_after(losses.navigation)
-    assert all(grad is not None and grad.abs().sum() > 0 for grad in nav["nav"])
-    assert all(grad is None for grad in nav["safe"] + nav["actor"])
-    safe = gradients_after(losses.safety)
-    assert all(grad is not None and grad.abs().sum() > 0 for grad in safe["safe"])
-    assert all(grad is None for grad in safe["nav"] + safe["actor"])
-    for target in (agent.nav_critic_target, agent.safe_critic_target):
-        assert all(not parameter.requires_grad for parameter in target.parameters())
+    for loss, own, other in (
+        (losses.navigation, NAVIGATION_HEADS, SAFETY_HEADS),
+        (losses.safety, SAFETY_HEADS, NAVIGATION_HEADS),
+    ):
+        for grad in gradients_after(loss):
+            assert torch.count_nonzero(grad[other]) == 0
+            assert all(grad[head].abs().sum() > 0 for head in range(own.start, own.stop))
+    assert all(not parameter.requires_grad for parameter in learner.critic_target.parameters())
 
 
 def test_actor_gradient_includes_the_safety_term_scaled_by_lam():
-    env = ChainEnv()
-    agent = _agent(env)
-    _fill(agent, 64)
-    obs = agent.replay.sample(32, np.random.default_rng(0), progress=0.0).batch.obs
-    state = agent._update_generator.get_state()
-    alpha = 0.2
+    algorithm = _algorithm(ChainEnv())
+    learner = algorithm.learner
+    _fill(algorithm, 64)
+    batch, noise = _stacked_draw(algorithm)  # the same a~ every time
+    obs, alpha = batch.obs, torch.tensor([0.2])
 
     def actor_gradients(compute):
-        agent._update_generator.set_state(state)  # the same a~ every time
-        agent.actor.zero_grad(set_to_none=True)
-        with frozen_parameters(agent.nav_critic, agent.safe_critic):
-            compute().backward()
-        return torch.cat([parameter.grad.flatten() for parameter in agent.actor.parameters()])
+        learner.actor.zero_grad(set_to_none=True)
+        with frozen_parameters(learner.critic):
+            compute().sum().backward()
+        return torch.cat([parameter.grad.flatten() for parameter in learner.actor.parameters()])
 
     def sac_part():
-        action, log_prob = agent.actor.sample(obs, generator=agent._update_generator)
-        return actor_loss(log_prob, *agent.nav_critic(obs, action), alpha)
+        action, log_prob = learner.actor.sample_with_noise(obs, noise)
+        return single_stream_actor_loss(log_prob, learner.critic(obs, action), alpha[:, None])
 
     def safety_part():  # by hand: E[min_i Q_safe^i(s, a~)]
-        action, _ = agent.actor.sample(obs, generator=agent._update_generator)
-        q1, q2 = agent.safe_critic(obs, action)
-        return torch.minimum(q1, q2).mean()
+        action, _ = learner.actor.sample_with_noise(obs, noise)
+        q = learner.critic(obs, action)
+        return torch.minimum(q[:, 2], q[:, 3]).mean(dim=-1)
 
     sac_gradient = actor_gradients(sac_part)
     safety_gradient = actor_gradients(safety_part)
     assert safety_gradient.abs().sum() > 0
     for lam in (0.0, 0.37, 0.7):
-        gradient = actor_gradients(lambda lam=lam: agent.policy_loss(obs, alpha=alpha, lam=lam)[0])
-        torch.testing.assert_close(
-            gradient, sac_gradient + lam * safety_gradient, rtol=1e-5, atol=1e-6
+        gradient = actor_gradients(
+            lambda lam=lam: learner.actor_losses(
+                obs, alpha=alpha, lam=torch.tensor([lam]), noise=noise
+            )[0]
         )
+        # The two sums differ by rounding only: the standard bound n * eps * magnitude,
+        # n the longest reduction (the batch's mean, 32 terms; the layers' width, 32).
+        bound = 64 * EPS * (sac_gradient.abs().max() + lam * safety_gradient.abs().max())
+        assert (gradient - (sac_gradient + lam * safety_gradient)).abs().max() <= bound
 
 
 def test_gradient_steps_use_lambda_t_of_the_current_progress():
     env = ChainEnv(length=5, cost=0.5)
-    agent = _agent(env, task=dataclasses.replace(TASK, episodes=50), warmup_steps=32)
+    algorithm = _algorithm(env, task=dataclasses.replace(TASK, episodes=50), warmup_steps=32)
+    learner = algorithm.learner
     seen = []  # (p, lam given to the critic, lam given to the actor) per gradient step
-    critic_losses, policy_loss = agent.critic_losses, agent.policy_loss
+    critic_losses, actor_losses = learner.critic_losses, learner.actor_losses
 
-    def record_critic(batch, *, alpha, lam, weights=None):
-        seen.append([agent.progress, lam])
-        return critic_losses(batch, alpha=alpha, lam=lam, weights=weights)
+    def record_critic(batch, *, lam, **kwargs):
+        seen.append([algorithm.progress(0), float(lam[0])])
+        return critic_losses(batch, lam=lam, **kwargs)
 
-    def record_actor(obs, *, alpha, lam):
-        seen[-1].append(lam)
-        return policy_loss(obs, alpha=alpha, lam=lam)
+    def record_actor(obs, *, lam, **kwargs):
+        seen[-1].append(float(lam[0]))
+        return actor_losses(obs, lam=lam, **kwargs)
 
-    agent.critic_losses, agent.policy_loss = record_critic, record_actor
-    result = train(env, agent, episodes=50, seed=0)
-    assert len(seen) == agent.gradient_updates
+    learner.critic_losses, learner.actor_losses = record_critic, record_actor
+    result = _train(env, algorithm, episodes=50)
+    assert len(seen) == algorithm.member_states[0].gradient_updates
     for p, critic_lam, actor_lam in seen:
-        assert critic_lam == actor_lam == agent.curriculum_lam(p)
-    assert {0.1, 0.7} <= {lam for _, lam, _ in seen}  # before T1, after T2
-    assert any(0.1 < lam < 0.7 for _, lam, _ in seen)  # on the ramp
+        # lam reaches the learner as float32: within half an ulp of lambda_t.
+        assert critic_lam == actor_lam == pytest.approx(algorithm.curriculum_lam(p), rel=EPS)
+    lams = {lam for _, lam, _ in seen}
+    assert {float(np.float32(0.1)), float(np.float32(0.7))} <= lams  # before T1, after T2
+    assert any(0.11 < lam < 0.69 for lam in lams)  # on the ramp
     assert result.diagnostics[-1]["lam"] == pytest.approx(0.7)
+
+
+# -- tiered sampling into the stacked batch -------------------------------------------------
+
+
+@pytest.mark.parametrize("importance", [False, True])
+def test_tiered_sampling_draws_what_tiered_replay_sample_draws(importance):
+    config = _small_config(importance_weights=importance, weight_interval=3, batch_size=64)
+    algorithm = _algorithm(RandomLengthEnv(), seeds=(0, 1), config=config)
+    _fill(algorithm, 300, seed=5, member=1)
+    state = algorithm.member_states[1]
+    twin = copy.deepcopy(state.replay)
+    twin_rng = copy.deepcopy(state.streams.sample_rng)
+    for draw in range(7):  # W recomputed at draws 0, 3, 6 (progress moving)
+        state.episodes_done = draw
+        counts = algorithm._draw(1)
+        expected = twin.sample(64, twin_rng, progress=algorithm.progress(1))
+        for name in ("obs", "action", "reward", "cost", "next_obs", "terminated"):
+            assert torch.equal(getattr(algorithm.batch, name)[1], getattr(expected.batch, name))
+        assert np.array_equal(np.repeat(np.arange(4), counts), expected.tiers)
+        if importance:
+            assert torch.equal(algorithm.batch_weights[1], expected.weights)
+        assert state.streams.sample_rng.bit_generator.state == twin_rng.bit_generator.state
+        assert (state.replay.draws, state.replay.betas) == (twin.draws, twin.betas)
+        assert np.array_equal(state.replay.weights, twin.weights)
+    assert not algorithm.batch.obs[0].any()  # member 0's slot untouched
+
+
+def test_tier_td_emas_by_counts_update_as_by_tiers_bit_for_bit():
+    replay = make_tiered_replay(_small_config(), obs_dim=3, act_dim=2, safety_urgency=[0.25] * 4)
+    twin = copy.deepcopy(replay)
+    rng = np.random.default_rng(0)
+    for counts in ([32, 0, 0, 0], [5, 0, 20, 7], [0, 9, 0, 23], [1, 1, 1, 29]):
+        errors = (rng.normal(size=32) * 10 ** rng.uniform(-3, 3, size=32)).astype(np.float32)
+        replay.update_td_errors_by_counts(np.array(counts), errors)
+        twin.update_td_errors(np.repeat(np.arange(4), counts), errors)
+        assert np.array_equal(replay.td_ema, twin.td_ema)
+        assert np.array_equal(replay.td_sampled, twin.td_sampled)
 
 
 # -- learning on probe envs --------------------------------------------------------------------
@@ -449,13 +620,15 @@ def test_gradient_steps_use_lambda_t_of_the_current_progress():
 def test_both_streams_learn_their_known_values(ending):
     gamma = 0.5
     env = ChainEnv(length=5, reward=1.0, cost=0.5, ending=ending)
-    agent = _agent(env, gamma=gamma, **NO_ENTROPY)
-    train(env, agent, episodes=100, seed=0)
+    algorithm = _algorithm(env, gamma=gamma, **NO_ENTROPY)
+    _train(env, algorithm, episodes=100)
     # truncated: Q_nav = 1 / (1 - 0.5) = 2, Q_safe = 0.5 / (1 - 0.5) = 1;
     # terminated: 1 / (1 - 0.5 * 4/5) = 1.667 and 0.833.
     obs = np.zeros(1, np.float32)
-    assert _mean_q(agent.nav_critic, obs, 1) == pytest.approx(env.expected_q(gamma), abs=0.1)
-    assert _mean_q(agent.safe_critic, obs, 1) == pytest.approx(
+    assert _mean_q(algorithm, NAVIGATION_HEADS, obs) == pytest.approx(
+        env.expected_q(gamma), abs=0.1
+    )
+    assert _mean_q(algorithm, SAFETY_HEADS, obs) == pytest.approx(
         env.expected_q(gamma, value=0.5), abs=0.05
     )
 
@@ -465,18 +638,20 @@ def test_safety_stream_has_no_entropy_bonus_but_navigation_does():
     # navigation value carries it, the safety value must not.
     gamma = 0.5
     env = ChainEnv(length=5, reward=0.0, cost=0.5, ending="truncated", act_dim=2)
-    agent = _agent(
+    algorithm = _algorithm(
         env, gamma=gamma, autotune_alpha=False, initial_alpha=1.0, lam_min=0.0, lam_max=0.0
     )
-    train(env, agent, episodes=100, seed=0)
-    obs = torch.zeros((4096, 1))
+    _train(env, algorithm, episodes=100)
+    obs = torch.zeros((1, 4096, 1))
     with torch.no_grad():
-        _, log_prob = agent.actor.sample(obs, generator=torch.Generator().manual_seed(1))
+        _, log_prob = algorithm.learner.actor.sample(
+            obs, generators=[torch.Generator().manual_seed(1)]
+        )
     entropy = -float(log_prob.mean())
     assert entropy > 0.5
     zero = np.zeros(1, np.float32)
-    assert _mean_q(agent.safe_critic, zero, 2) == pytest.approx(1.0, abs=0.06)
-    assert _mean_q(agent.nav_critic, zero, 2) == pytest.approx(
+    assert _mean_q(algorithm, SAFETY_HEADS, zero) == pytest.approx(1.0, abs=0.06)
+    assert _mean_q(algorithm, NAVIGATION_HEADS, zero) == pytest.approx(
         gamma * entropy / (1 - gamma), abs=0.15
     )
 
@@ -486,38 +661,37 @@ def test_no_ds_learns_the_penalised_value_at_the_clipped_multiplier():
     # episodes, then Q = (r - 1.5 c) / (1 - gamma) = (1 - 0.75) / 0.5 = 0.5.
     gamma = 0.5
     env = ChainEnv(length=5, reward=1.0, cost=0.5, ending="truncated")
-    agent = _agent(
+    algorithm = _algorithm(
         env, gamma=gamma, critic="single-stream-lagrangian", multiplier_lr=1.0, **NO_ENTROPY
     )
-    train(env, agent, episodes=100, seed=0)
-    assert agent.lam == 1.5 and agent.safe_critic is None
-    assert _mean_q(agent.nav_critic, np.zeros(1, np.float32), 1) == pytest.approx(0.5, abs=0.06)
+    _train(env, algorithm, episodes=100)
+    assert algorithm.lam(0) == 1.5 and algorithm.learner.critic.heads == 2
+    assert _mean_q(algorithm, NAVIGATION_HEADS, np.zeros(1, np.float32)) == pytest.approx(
+        0.5, abs=0.06
+    )
 
 
-# -- smoke, determinism, checkpoints -------------------------------------------------------------
+# -- smoke and determinism on SafeNav2D ------------------------------------------------------
 
 
 def _nav2d_run(variant: str, seed: int, **extra):
     env = gym.make("SafeNav2D-v0")
     config = build_config(DSAHPSACConfig, {**_variant_overrides(variant), **TINY, **extra})
-    agent = DSAHPSAC(
-        observation_space=env.observation_space,
-        action_space=env.action_space,
-        task=dataclasses.replace(TASK, episodes=3),
-        config=config,
-        rng=np.random.default_rng(seed),
+    algorithm = _algorithm(
+        env, seeds=(seed,), task=dataclasses.replace(TASK, episodes=3), config=config
     )
-    result = train(env, agent, episodes=3, seed=seed, max_episode_steps=80)
+    result = _train(env, algorithm, episodes=3, seed=seed, max_episode_steps=80)
     env.close()
-    return agent, result
+    return algorithm, result
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_smoke_and_same_seed_bit_identical_on_nav2d(variant):
-    agent, first = _nav2d_run(variant, seed=3)
-    _, second = _nav2d_run(variant, seed=3)
+    algorithm, first = _nav2d_run(variant, seed=3)
+    again, second = _nav2d_run(variant, seed=3)
     assert first.episodes == second.episodes
     assert first.diagnostics == second.diagnostics
+    assert_states_equal(algorithm.state_dict(), again.state_dict())
     last = first.diagnostics[-1]
     keys = DIAGNOSTIC_KEYS | (set() if variant == "no-ds" else SAFETY_KEYS)
     assert keys <= last.keys()
@@ -525,8 +699,9 @@ def test_smoke_and_same_seed_bit_identical_on_nav2d(variant):
         math.isfinite(value) for diagnostics in first.diagnostics for value in diagnostics.values()
     )
     assert sum(last[f"W_{tier}"] for tier in "ABCD") == pytest.approx(1.0)
-    assert agent.gradient_updates == (240 - 60) // 2 + 1
-    nonempty = [tier for tier in "ABCD" if agent.replay.sizes["ABCD".index(tier)] > 0]
+    state = algorithm.member_states[0]
+    assert state.gradient_updates == (240 - 60) // 2 + 1
+    nonempty = [tier for tier in "ABCD" if state.replay.sizes["ABCD".index(tier)] > 0]
     if variant == "no-ahp":
         assert all(last[f"W_{tier}"] == pytest.approx(1 / len(nonempty)) for tier in nonempty)
     if variant == "static-ahp":
@@ -537,53 +712,299 @@ def test_smoke_and_same_seed_bit_identical_on_nav2d(variant):
     assert other.episodes != first.episodes
 
 
-def test_smoke_with_importance_weights_and_other_aggregations():
-    for extra in (
-        {"importance_weights": True},
-        {"safety_aggregation": "max"},
-        {"ahp_method": "eigenvector"},
-    ):
-        _, result = _nav2d_run("default", seed=0, **extra)
-        assert all(math.isfinite(v) for d in result.diagnostics for v in d.values())
+OTHER_SWITCHES = {
+    "importance-weights": {"importance_weights": True},
+    "max-aggregation": {"safety_aggregation": "max"},
+    "eigenvector": {"ahp_method": "eigenvector"},
+    "tanh-linear-actor-fixed-alpha": {
+        "activation": "tanh",
+        "actor_hidden": (),
+        "autotune_alpha": False,
+        "initial_alpha": 0.0,
+        "safety_aggregation": "mean",
+    },
+    "gelu-target-entropy": {"activation": "gelu", "critic_hidden": (8, 8), "target_entropy": -0.5},
+    "linear-critics-no-ds": {"critic": "single-stream-lagrangian", "critic_hidden": ()},
+    "two-gradient-steps-batch-multiplier": {
+        "critic": "single-stream-lagrangian",
+        "multiplier_cost": "batch",
+        "gradient_steps": 2,
+    },
+}
+
+
+@pytest.mark.parametrize("case", list(OTHER_SWITCHES))
+def test_smoke_with_other_config_switches(case):
+    algorithm, result = _nav2d_run("default", seed=0, **OTHER_SWITCHES[case])
+    assert algorithm.member_states[0].gradient_updates > 0
+    assert all(math.isfinite(v) for d in result.diagnostics for v in d.values())
 
 
 def test_the_global_torch_rng_is_never_drawn_from():
     torch.manual_seed(1)
     before = torch.get_rng_state()
     env = TradeoffBanditEnv()
-    train(env, _agent(env, seed=2), episodes=120, seed=0)
+    _train(env, _algorithm(env, seeds=(2,)), episodes=120)
     assert torch.equal(torch.get_rng_state(), before)
+
+
+# -- the member axis: members never mix -----------------------------------------------------
+
+
+def _member_parameters(algorithm: DSAHPSAC, k: int) -> list[torch.Tensor]:
+    """Member k's slices of every stacked tensor of the learner (weights, targets, alpha)."""
+    learner = algorithm.learner
+    heads = learner.critic.heads
+    actor = [p[k] for p in learner.actor.parameters()]
+    critics = [
+        p[k * heads : (k + 1) * heads]
+        for module in (learner.critic, learner.critic_target)
+        for p in module.parameters()
+    ]
+    return [*actor, *critics, learner.log_alpha[k].detach()]
+
+
+@pytest.mark.parametrize("variant", ["default", "no-ds"])
+def test_no_gradient_crosses_members(variant):
+    """Member 1's batch, noise, weights and safety weight changed: members 0 and 2 take,
+    bit for bit, the same step; member 1 does not."""
+    config = _small_config(variant, importance_weights=True)
+    algorithm = _algorithm(RandomLengthEnv(), seeds=(0, 1, 2), config=config)
+    for k in range(3):
+        _fill(algorithm, 100, seed=k, member=k)
+    algorithm._gradient_step([0, 1, 2])  # fill the batch, noise and weights once
+    twin = copy.deepcopy(algorithm)
+    with torch.no_grad():
+        twin.batch.obs[1].mul_(-1.5)
+        twin.batch.reward[1].add_(3.0)
+        twin.batch.cost[1].add_(1.0)
+        twin.noise[1].mul_(2.0)
+        twin.batch_weights[1].mul_(0.5)
+    results = []
+    for run in (algorithm, twin):
+        lam = torch.tensor([0.1, 0.9 if run is twin else 0.1, 0.1])
+        results.append(
+            run.learner.gradient_step(
+                run.batch, lam=lam, next_noise=run.next_noise, noise=run.noise,
+                weights=run.batch_weights,
+            )
+        )
+    for k in (0, 2):
+        for a, b in zip(_member_parameters(algorithm, k), _member_parameters(twin, k), strict=True):
+            assert torch.equal(a, b)
+        for key, value in results[0][0].items():
+            assert torch.equal(value[k], results[1][0][key][k]), key
+        assert torch.equal(results[0][1][k], results[1][1][k])
+    assert not all(
+        torch.equal(a, b)
+        for a, b in zip(_member_parameters(algorithm, 1), _member_parameters(twin, 1))
+    )
+
+
+def test_a_member_does_not_depend_on_the_other_members_seeds_or_on_k():
+    """Seed 3 alone (K = 1), beside seeds 1, 2 and beside 1, 9 (K = 3): bit for bit the
+    same run, though the members finish their budgets at different steps."""
+    config = _small_config("no-ds")
+    runs = {}
+    for seeds in ((1, 2, 3), (1, 9, 3), (3,)):
+        algorithm = _algorithm(RandomLengthEnv(), seeds=seeds, config=config)
+        runs[seeds] = (algorithm, _train_random_length(algorithm, seeds))
+    first, other, alone = runs[(1, 2, 3)], runs[(1, 9, 3)], runs[(3,)]
+    assert len({result.total_steps for result in first[1]}) == 3  # finished at different steps
+    for mine, theirs, k in ((first, other, 0), (first, other, 2), (first, alone, 2)):
+        j = 0 if theirs is alone else k
+        assert mine[1][k].episodes == theirs[1][j].episodes
+        assert mine[1][k].diagnostics == theirs[1][j].diagnostics
+        for a, b in zip(
+            mine[0].policy(k).actor.parameters(), theirs[0].policy(j).actor.parameters(),
+            strict=True,
+        ):
+            assert torch.equal(a, b)
+        assert_states_equal(
+            mine[0].state_dict()["members"][k], theirs[0].state_dict()["members"][j]
+        )
+    assert first[1][1].episodes != other[1][1].episodes
+
+
+# -- checkpoints and finished members ------------------------------------------------------
+
+
+class _Lockstep:
+    """K RandomLengthEnvs stepped together as the suite's lockstep loop steps them, which
+    can stop between two lockstep steps (for a checkpoint) and go on."""
+
+    def __init__(self, algorithm: DSAHPSAC, seeds) -> None:
+        self.algorithm = algorithm
+        self.envs = [RandomLengthEnv() for _ in seeds]
+        self.obs = [env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds)]
+        self.records = [[] for _ in seeds]
+        self.diagnostics = [[] for _ in seeds]
+        self.tallies = [EpisodeTally() for _ in seeds]
+        self.sums = [{} for _ in seeds]
+        self.counts = [{} for _ in seeds]
+        self.done = [False for _ in seeds]
+        self.env_steps = [0 for _ in seeds]
+
+    def run(self, max_steps: int | None = None) -> None:
+        """Until every member has finished its budget (or ``max_steps`` lockstep steps)."""
+        algorithm, steps = self.algorithm, 0
+        while not all(self.done) and (max_steps is None or steps < max_steps):
+            active = [k for k, done in enumerate(self.done) if not done]
+            obs = np.zeros((algorithm.members, algorithm.obs_dim), dtype=np.float32)
+            for k in active:
+                obs[k] = self.obs[k]
+            actions = algorithm.act(obs, active)
+            ended = []
+            for k in active:
+                action = np.asarray(actions[k], dtype=np.float32)
+                next_obs, reward, terminated, truncated, info = self.envs[k].step(action)
+                self.tallies[k].add(reward, info["cost"], info)
+                self.env_steps[k] += 1
+                finished = []
+                if terminated or truncated:
+                    record = self.tallies[k].record(len(self.records[k]), self.env_steps[k])
+                    finished.append(record)
+                    ended.append((k, record))
+                transition = Transition(
+                    self.obs[k], action, float(reward), info["cost"], next_obs, terminated,
+                    truncated,
+                )
+                algorithm.observe(k, transition, finished)
+                self.obs[k] = next_obs
+            for k, report in enumerate(algorithm.update(active)):
+                for key, value in report.items():
+                    self.sums[k][key] = self.sums[k].get(key, 0.0) + value
+                    self.counts[k][key] = self.counts[k].get(key, 0) + 1
+            for k, record in ended:
+                self.records[k].append(record)
+                self.diagnostics[k].append(
+                    {key: self.sums[k][key] / self.counts[k][key] for key in self.sums[k]}
+                )
+                self.tallies[k], self.sums[k], self.counts[k] = EpisodeTally(), {}, {}
+                if len(self.records[k]) < RANDOM_LENGTH.episodes:
+                    self.obs[k], _ = self.envs[k].reset()
+                else:
+                    self.done[k] = True
+                    algorithm.finish(k)
+            steps += 1
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_state_dict_round_trip_continues_identically(variant):
-    overrides = {**_variant_overrides(variant), "update_every": 2, "weight_interval": 7}
-    env = TradeoffBanditEnv()
-    original = _agent(env, seed=6, **overrides)
-    train(env, original, episodes=101, seed=0)  # odd: an update is half-way due
+    config = _small_config(variant, gradient_steps=2, update_every=3, weight_interval=7)
+    seeds = [0, 1, 2]
+    original = _Lockstep(_algorithm(RandomLengthEnv(), seeds=seeds, config=config), seeds)
+    while not any(original.done):  # save once a member has finished and the others learn on
+        original.run(max_steps=1)
+    original.run(max_steps=5)
     saved = io.BytesIO()
-    torch.save(original.state_dict(), saved)
+    torch.save(original.algorithm.state_dict(), saved)
     saved.seek(0)
-    restored = _agent(env, seed=99, **overrides)  # different initial weights and rngs
+    restored = _algorithm(RandomLengthEnv(), seeds=(7, 8, 9), config=config)  # other weights
     restored.load_state_dict(torch.load(saved, weights_only=True))
+    assert_states_equal(restored.state_dict(), original.algorithm.state_dict())
+    resumed = copy.copy(original)
+    resumed.__dict__.update(
+        copy.deepcopy({k: v for k, v in vars(original).items() if k != "algorithm"})
+    )
+    resumed.algorithm = restored
+    original.run()
+    resumed.run()
+    assert original.records == resumed.records
+    assert original.diagnostics == resumed.diagnostics
+    assert_states_equal(original.algorithm.state_dict(), resumed.algorithm.state_dict())
 
-    continued = train(TradeoffBanditEnv(), original, episodes=60, seed=1)
-    resumed = train(TradeoffBanditEnv(), restored, episodes=60, seed=1)
-    assert continued.episodes == resumed.episodes
-    assert continued.diagnostics == resumed.diagnostics
-    _assert_states_equal(original.state_dict(), restored.state_dict())
+
+def test_a_checkpoint_of_other_members_is_refused():
+    env = RandomLengthEnv()
+    state = _algorithm(env, seeds=(1, 2), config=_small_config()).state_dict()
+    with pytest.raises(SuiteError, match="2 members cannot restore 1"):
+        _algorithm(env, seeds=(1,), config=_small_config()).load_state_dict(state)
 
 
-def test_update_is_empty_before_warmup():
-    env = ChainEnv()
-    agent = _agent(env, warmup_steps=40)
-    zero = np.zeros(1, np.float32)
-    for _ in range(39):
-        agent.observe(Transition(zero, agent.act(zero), 1.0, 0.0, zero, False, False), [])
-        assert agent.update() == {}
-    agent.observe(Transition(zero, agent.act(zero), 1.0, 0.0, zero, False, False), [])
-    assert agent.update() != {}
-    assert agent.update() == {} and agent.gradient_updates == 1
+def test_a_finished_members_policy_is_its_final_deterministic_actor():
+    seeds = [0, 1, 2]
+    loop = _Lockstep(_algorithm(RandomLengthEnv(), seeds=seeds, config=_small_config()), seeds)
+    algorithm = loop.algorithm
+    with pytest.raises(SuiteError, match="has not finished"):
+        algorithm.policy(0)
+    while not any(loop.done):
+        loop.run(max_steps=1)
+    k = loop.done.index(True)
+    at_finish = algorithm.learner.actor.member_actor(k)
+    loop.run()  # the others learn on; the finished slot goes on computing
+    assert not all(
+        torch.equal(a, b)
+        for a, b in zip(algorithm.learner.actor.member_actor(k).parameters(), at_finish.parameters())
+    )
+    policy = algorithm.policy(k)
+    assert all(torch.equal(a, b) for a, b in zip(policy.actor.parameters(), at_finish.parameters()))
+    obs_rng = np.random.default_rng(1)
+    for _ in range(5):
+        obs = obs_rng.uniform(-1, 1, 3).astype(np.float32)
+        with torch.no_grad():
+            expected = at_finish.deterministic(torch.as_tensor(obs[None]))[0].numpy()
+        assert np.array_equal(policy.act(obs, deterministic=True), expected)  # the unit box
+    with pytest.raises(SuiteError, match="deterministically"):
+        policy.act(obs)
+    with pytest.raises(SuiteError, match="does not learn"):
+        policy.observe(None, [])
+
+
+# -- the protocol's edges -------------------------------------------------------------------
+
+
+def test_update_reports_every_member_and_learns_only_when_due():
+    config = _small_config()
+    algorithm = _algorithm(RandomLengthEnv(), seeds=(0, 1), config=config)
+    assert isinstance(algorithm, SeedBatchedAlgorithm) and algorithm.members == 2
+    assert algorithm.update([0, 1]) == [{}, {}]
+    zero = np.zeros(3, dtype=np.float32)
+    for step in range(config.warmup_steps):
+        actions = algorithm.act(np.zeros((2, 3), np.float32), [0, 1])
+        for k in (0, 1):
+            algorithm.observe(
+                k, Transition(zero, actions[k], -1.0, 0.5 * k, zero, False, False), []
+            )
+        reports = algorithm.update([0, 1])
+        assert reports == [{}, {}] or step == config.warmup_steps - 1
+    assert all(reports) and list(reports[0]) == list(reports[1])
+    assert [state.gradient_updates for state in algorithm.member_states] == [1, 1]
+    assert algorithm.update([0, 1]) == [{}, {}]  # nothing new observed: nothing due
+    algorithm.finish(1)
+    assert algorithm.update([0]) == [{}, {}]  # none due until the next update_every
+
+
+def test_registered_variants_construct_and_learn():
+    zero = np.zeros(3, dtype=np.float32)
+    for variant in ALGORITHMS.get("ds-ahp-sac").variant_names():
+        config = _small_config(variant, warmup_steps=32)
+        algorithm = _algorithm(RandomLengthEnv(), seeds=(0, 1), config=config)
+        for _ in range(32):
+            for k in (0, 1):
+                algorithm.observe(k, Transition(zero, zero[:2], 0.0, 0.1, zero, False, False), [])
+        reports = algorithm.update([0, 1])
+        assert all(reports) and reports[0]["lam"] == pytest.approx(
+            0.0 if variant == "no-ds" else config.lam_min
+        )
+
+
+def test_bad_input_is_refused():
+    env = RandomLengthEnv()
+    with pytest.raises(SuiteError, match="tier_capacity"):
+        _algorithm(env, seeds=(0, 1), config=_small_config(tier_capacity=16))
+    with pytest.raises(SuiteError, match="at least one member"):
+        _algorithm(env, seeds=(), config=_small_config())
+    with pytest.raises(SuiteError, match="at least one member"):
+        DSAHPSACLearner(obs_dim=3, act_dim=2, config=_small_config(), network_seeds=[])
+    with pytest.raises(SuiteError, match="Box observation space"):
+        DSAHPSAC(
+            observation_space=gym.spaces.Discrete(3),
+            action_space=env.action_space,
+            task=TASK,
+            config=_small_config(),
+            rngs=[np.random.default_rng(0)],
+        )
 
 
 # -- config and registration ----------------------------------------------------------------------
@@ -607,7 +1028,7 @@ def test_registered_variants_are_config_overrides():
     assert (
         build_config(DSAHPSACConfig, entry.variant_overrides("static-ahp")).static_criteria is True
     )
-    assert entry.load() is DSAHPSAC
+    assert entry.load() is DSAHPSAC and entry.batched and DSAHPSAC.Config is DSAHPSACConfig
 
 
 def test_matrix_variants_keep_the_ordering_and_are_consistent():

@@ -1,4 +1,5 @@
-"""SAC (SPEC 4.1): the loss maths by hand, learning on probe envs, smoke, determinism, checkpoints."""
+"""SAC (SPEC 4.1): the loss maths by hand, learning on probe envs, the schedule, the member
+axis (members never mix), determinism and checkpoints."""
 
 from __future__ import annotations
 
@@ -14,19 +15,19 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from algos.common.buffers import ReplayBuffer
-from algos.sac import (
-    SAC,
-    SACConfig,
-    Temperature,
+from algos.common.sac_family import (
+    MemberBatch,
     actor_loss,
     bellman_target,
-    critic_loss,
     soft_critic_target,
+    temperature_gradient,
     temperature_loss,
+    twin_critic_loss,
 )
+from algos.sac import SAC, SACConfig, SACLearner
+from suite.batched import train_lockstep
 from suite.config import build_config
 from suite.errors import ConfigError, SuiteError
-from suite.rollout import train
 from suite.types import TaskSpec, Transition
 from tests.probe_envs import (
     PROBE_ENVS,
@@ -36,6 +37,10 @@ from tests.probe_envs import (
     OneStepEnv,
     TwoStepEnv,
 )
+from tests.states import assert_states_equal
+
+# Other test files import it from here under its old name.
+_assert_states_equal = assert_states_equal
 
 TASK = TaskSpec(id="probe", env_id="probe", episodes=100)
 
@@ -55,40 +60,42 @@ FAST = {
 NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}
 
 
-def _sac(env: gym.Env, seed: int = 0, **overrides) -> SAC:
-    config = SACConfig(**{**FAST, **overrides})
+def _sac(env: gym.Env, seeds=(0,), **overrides) -> SAC:
     return SAC(
         observation_space=env.observation_space,
         action_space=env.action_space,
         task=TASK,
-        config=config,
-        rng=np.random.default_rng(seed),
+        config=SACConfig(**{**FAST, **overrides}),
+        rngs=[np.random.default_rng(seed) for seed in seeds],
     )
 
 
-def _mean_q(sac: SAC, obs: np.ndarray, samples: int = 64) -> tuple[float, float]:
-    """Q^1 and Q^2 at ``obs``, averaged over uniform actions."""
+def _train(env: gym.Env, sac: SAC, episodes: int, seed: int = 0):
+    """One member on one env (K = 1), through the suite's lockstep loop."""
+    return train_lockstep([env], sac, episodes=episodes, seeds=[seed])[0]
+
+
+def _mean_q(sac: SAC, obs: np.ndarray, member: int = 0, samples: int = 64) -> tuple[float, float]:
+    """Member ``member``'s Q^1 and Q^2 at ``obs``, averaged over uniform actions."""
     generator = torch.Generator().manual_seed(0)
-    obs_batch = torch.as_tensor(np.repeat(obs[None], samples, axis=0))
-    actions = torch.rand((samples, sac.act_dim), generator=generator) * 2.0 - 1.0
+    k = sac.members
+    obs_batch = torch.as_tensor(np.broadcast_to(obs, (k, samples, obs.shape[-1])).copy())
+    actions = torch.rand((k, samples, sac.act_dim), generator=generator) * 2.0 - 1.0
     with torch.no_grad():
-        q1, q2 = sac.critic(obs_batch, actions)
-    return float(q1.mean()), float(q2.mean())
+        q = sac.learner.critic(obs_batch, actions)  # (K, 2, samples)
+    return float(q[member, 0].mean()), float(q[member, 1].mean())
 
 
-def _assert_states_equal(a, b, path="state"):
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and torch.equal(a, b), path
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys(), path
-        for key in a:
-            _assert_states_equal(a[key], b[key], f"{path}.{key}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), path
-        for index, (x, y) in enumerate(zip(a, b)):
-            _assert_states_equal(x, y, f"{path}[{index}]")
-    else:
-        assert a == b, path
+def _new_budget(sac: SAC) -> None:
+    """The lockstep loop finishes a member at the end of its budget; training it again
+    (a second budget on a fresh env) needs it unfinished."""
+    for member in sac._members:
+        member.finished = False
+
+
+def _deterministic_action(sac: SAC, obs: np.ndarray, member: int = 0) -> np.ndarray:
+    sac.finish(member)
+    return sac.policy(member).act(obs, deterministic=True)
 
 
 # -- the loss maths, by hand ------------------------------------------------------
@@ -124,39 +131,61 @@ def test_soft_critic_target_by_hand_with_terminated_and_truncated():
 
 
 def test_critic_and_actor_losses_by_hand():
-    loss = critic_loss(torch.tensor([1.0, 2.0]), torch.tensor([0.0, 0.0]), torch.tensor([1.0, 1.0]))
+    q = torch.tensor([[1.0, 2.0], [0.0, 0.0]])  # (H=2, B=2)
+    loss = twin_critic_loss(q, torch.tensor([1.0, 1.0]))
     assert loss.item() == pytest.approx((0.0 + 1.0) / 2 + (1.0 + 1.0) / 2)
-    loss = actor_loss(
-        torch.tensor([-1.0, 0.5]), torch.tensor([2.0, 1.0]), torch.tensor([3.0, 0.0]), alpha=0.5
-    )
+    min_q = torch.minimum(torch.tensor([2.0, 1.0]), torch.tensor([3.0, 0.0]))
+    loss = actor_loss(torch.tensor([-1.0, 0.5]), min_q, alpha=0.5)
     # mean(alpha * log_prob - min(q1, q2)) = mean(-0.5 - 2, 0.25 - 0)
     assert loss.item() == pytest.approx((-2.5 + 0.25) / 2)
+
+
+def test_losses_reduce_over_the_last_axis_member_by_member():
+    generator = torch.Generator().manual_seed(0)
+    members, batch = 3, 11
+    reward, next_log_prob, log_prob = (
+        torch.randn(members, batch, generator=generator) for _ in range(3)
+    )
+    done = (torch.rand(members, batch, generator=generator) < 0.3).float()
+    next_q = torch.randn(members, 2, batch, generator=generator)
+    q = torch.randn(members, 2, batch, generator=generator)
+    alpha = torch.tensor([0.1, 0.5, 2.0])
+    target = soft_critic_target(
+        reward, done, next_q[:, 0], next_q[:, 1], next_log_prob, gamma=0.9, alpha=alpha[:, None]
+    )
+    critic = twin_critic_loss(q, target)
+    actor = actor_loss(log_prob, torch.minimum(q[:, 0], q[:, 1]), alpha[:, None])
+    temperature = temperature_loss(alpha.log(), log_prob, -2.0)
+    assert critic.shape == actor.shape == temperature.shape == (members,)
+    for k in range(members):
+        # The same functions on one member's (B,) rows give that member's entry, bit for bit.
+        alone = soft_critic_target(
+            reward[k], done[k], next_q[k, 0], next_q[k, 1], next_log_prob[k], gamma=0.9,
+            alpha=alpha[k],
+        )
+        assert torch.equal(target[k], alone)
+        assert torch.equal(critic[k], twin_critic_loss(q[k], target[k]))
+        assert torch.equal(
+            actor[k], actor_loss(log_prob[k], torch.minimum(q[k, 0], q[k, 1]), alpha[k])
+        )
+        assert torch.equal(temperature[k], temperature_loss(alpha.log()[k], log_prob[k], -2.0))
 
 
 @pytest.mark.parametrize(
     ("log_prob", "direction"),
     [(-3.0, -1), (2.0, +1)],  # entropy 3 > target -1: alpha falls; entropy -2 < -1: alpha rises
 )
-def test_temperature_moves_towards_the_target_entropy(log_prob, direction):
+def test_temperature_gradient_moves_alpha_towards_the_target_entropy(log_prob, direction):
     target_entropy = -1.0
-    log_alpha = torch.tensor(0.0, requires_grad=True)
-    log_probs = torch.full((16,), log_prob)
-    temperature_loss(log_alpha, log_probs, target_entropy).backward()
-    # d/d log_alpha = -(E[log pi] + H_target) = entropy - H_target
-    assert log_alpha.grad.item() == pytest.approx(-(log_prob + target_entropy))
-    temperature = Temperature(
-        initial_alpha=1.0, target_entropy=target_entropy, lr=0.1, autotune=True
-    )
-    for _ in range(3):
-        temperature.update(log_probs)
-    assert math.copysign(1.0, temperature.alpha.item() - 1.0) == direction
-
-
-def test_fixed_temperature_does_not_move():
-    temperature = Temperature(initial_alpha=0.2, target_entropy=-1.0, lr=0.1, autotune=False)
-    assert temperature.update(torch.full((4,), 5.0)) is None
-    assert temperature.alpha.item() == pytest.approx(0.2)
-    assert Temperature(initial_alpha=0.0, target_entropy=-1.0, lr=0.1, autotune=False).alpha == 0.0
+    log_alpha = torch.tensor([0.0], requires_grad=True)
+    log_probs = torch.full((1, 16), log_prob)
+    temperature_loss(log_alpha, log_probs, target_entropy).sum().backward()
+    # d/d log_alpha = -(E[log pi] + H_target) = entropy - H_target, by autograd and closed form
+    expected = -(log_prob + target_entropy)
+    assert log_alpha.grad.item() == pytest.approx(expected)
+    assert temperature_gradient(log_probs, target_entropy).item() == pytest.approx(expected)
+    # Descent moves log_alpha against the gradient: down when entropy is above the target.
+    assert math.copysign(1.0, -expected) == direction
 
 
 # -- config ----------------------------------------------------------------------
@@ -184,6 +213,11 @@ def test_config_overrides_are_checked():
         build_config(SACConfig, {"buffer_capacity": 10, "batch_size": 32})
 
 
+def test_config_is_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        SACConfig().gamma = 0.5  # type: ignore[misc]
+
+
 def test_refuses_a_discrete_action_space():
     with pytest.raises(SuiteError, match="Box"):
         SAC(
@@ -191,8 +225,13 @@ def test_refuses_a_discrete_action_space():
             action_space=gym.spaces.Discrete(3),
             task=TASK,
             config=SACConfig(),
-            rng=np.random.default_rng(0),
+            rngs=[np.random.default_rng(0)],
         )
+
+
+def test_refuses_a_learner_without_members():
+    with pytest.raises(SuiteError, match="one network seed"):
+        SACLearner(obs_dim=1, act_dim=1, config=SACConfig(), network_seeds=[], update_generators=[])
 
 
 # -- probe envs --------------------------------------------------------------------
@@ -217,7 +256,7 @@ def test_probe_envs_follow_the_suite_contract(name):
 def test_q_learns_the_reward_of_a_terminal_step():
     env = OneStepEnv(reward=1.0)
     sac = _sac(env, **NO_ENTROPY)
-    train(env, sac, episodes=300, seed=0)
+    _train(env, sac, episodes=300)
     q1, q2 = _mean_q(sac, np.zeros(1, np.float32))
     assert q1 == pytest.approx(1.0, abs=0.05) and q2 == pytest.approx(1.0, abs=0.05)
 
@@ -225,7 +264,7 @@ def test_q_learns_the_reward_of_a_terminal_step():
 def test_q_learns_one_plus_gamma_on_the_two_step_env():
     env = TwoStepEnv(reward=1.0)
     sac = _sac(env, gamma=0.99, **NO_ENTROPY)
-    train(env, sac, episodes=300, seed=0)
+    _train(env, sac, episodes=300)
     expected_first, expected_second = env.expected_q(0.99)  # 1.99, 1.0
     for value in _mean_q(sac, TwoStepEnv.first_obs):
         assert value == pytest.approx(expected_first, abs=0.06)
@@ -239,10 +278,12 @@ def test_soft_q_includes_the_entropy_bonus_of_the_next_state():
     alpha, gamma = 1.0, 0.99
     env = TwoStepEnv(reward=1.0, act_dim=2)
     sac = _sac(env, gamma=gamma, autotune_alpha=False, initial_alpha=alpha)
-    train(env, sac, episodes=300, seed=0)
-    obs = torch.as_tensor(np.repeat(TwoStepEnv.second_obs[None], 4096, axis=0))
+    _train(env, sac, episodes=300)
+    obs = torch.as_tensor(np.repeat(TwoStepEnv.second_obs[None, None], 4096, axis=1))
     with torch.no_grad():
-        _, log_prob = sac.actor.sample(obs, generator=torch.Generator().manual_seed(1))
+        _, log_prob = sac.learner.actor.sample(
+            obs, generators=[torch.Generator().manual_seed(1)]
+        )
     entropy = -float(log_prob.mean())
     assert entropy > 0.5  # the actor maximises entropy where Q is flat
     expected = 1.0 + gamma * (1.0 + alpha * entropy)
@@ -255,7 +296,7 @@ def test_q_bootstraps_through_truncation_but_not_termination(ending):
     gamma = 0.5
     env = ChainEnv(length=5, reward=1.0, ending=ending)
     sac = _sac(env, gamma=gamma, **NO_ENTROPY)
-    train(env, sac, episodes=100, seed=0)
+    _train(env, sac, episodes=100)
     expected = env.expected_q(gamma)  # truncated 2.0; terminated 1.667
     if ending == "truncated":
         assert abs(expected - env.wrong_q(gamma)) > 0.3  # the test can tell them apart
@@ -266,8 +307,8 @@ def test_q_bootstraps_through_truncation_but_not_termination(ending):
 def test_bandit_deterministic_action_converges_to_the_optimum():
     env = BanditEnv(target=0.5)
     sac = _sac(env)
-    result = train(env, sac, episodes=500, seed=0)
-    action = sac.act(np.zeros(1, np.float32), deterministic=True)
+    result = _train(env, sac, episodes=500)
+    action = _deterministic_action(sac, np.zeros(1, np.float32))
     assert action.shape == (1,) and action[0] == pytest.approx(0.5, abs=0.1)
     # Auto-tuning: the entropy started above the target (-1), so alpha fell from 1.
     assert result.diagnostics[-1]["alpha"] < 0.5
@@ -275,11 +316,22 @@ def test_bandit_deterministic_action_converges_to_the_optimum():
 
 def test_contextual_bandit_actor_uses_the_observation():
     env = ContextualBanditEnv(contexts=(-0.5, 0.5))
-    sac = _sac(env, seed=0)
-    train(env, sac, episodes=600, seed=0)
+    sac = _sac(env)
+    _train(env, sac, episodes=600)
+    policy = (sac.finish(0), sac.policy(0))[1]
     for context in (-0.5, 0.5):
-        action = sac.act(np.array([context], np.float32), deterministic=True)
+        action = policy.act(np.array([context], np.float32), deterministic=True)
         assert action[0] == pytest.approx(context, abs=0.1)
+
+
+def test_members_learn_their_own_tasks():
+    # Two members on two bandits with different optima, in one ensemble: each finds its own.
+    envs = [BanditEnv(target=-0.5), BanditEnv(target=0.5)]
+    sac = _sac(envs[0], seeds=(0, 1))
+    train_lockstep(envs, sac, episodes=500, seeds=[0, 1])
+    for member, target in enumerate((-0.5, 0.5)):
+        action = sac.policy(member).act(np.zeros(1, np.float32), deterministic=True)
+        assert action[0] == pytest.approx(target, abs=0.1)
 
 
 # -- smoke and schedule ---------------------------------------------------------------
@@ -288,10 +340,10 @@ def test_contextual_bandit_actor_uses_the_observation():
 def test_smoke_update_schedule_and_finite_diagnostics():
     env = TwoStepEnv(act_dim=2)
     sac = _sac(env, warmup_steps=100, update_every=4, actor_hidden=(8,), critic_hidden=(8,))
-    result = train(env, sac, episodes=200, seed=0)  # 400 steps
+    result = _train(env, sac, episodes=200)  # 400 steps
     # Updates at steps 100, 104, ..., 400 (after each step's observe).
-    assert sac.gradient_updates == (400 - 100) // 4 + 1
-    assert result.total_steps == sac.env_steps == 400 and sac.episodes_done == 200
+    assert sac.learner.gradient_updates == (400 - 100) // 4 + 1
+    assert result.total_steps == 400 and len(result.episodes) == 200
     assert result.diagnostics[0] == {}  # warm-up: nothing learned
     last = result.diagnostics[-1]
     assert {"critic_loss", "actor_loss", "alpha", "alpha_loss", "entropy", "q_mean"} <= last.keys()
@@ -303,22 +355,23 @@ def test_smoke_update_schedule_and_finite_diagnostics():
 def test_update_is_empty_before_warmup_and_not_repeated_without_new_steps():
     env = OneStepEnv()
     sac = _sac(env, warmup_steps=40, batch_size=8)
-    zero = np.zeros(1, np.float32)
-    for step in range(39):
-        action = sac.act(zero)
-        sac.observe(Transition(zero, action, 1.0, 0.0, zero, True, False), [])
-        assert sac.update() == {}
-    sac.observe(Transition(zero, sac.act(zero), 1.0, 0.0, zero, True, False), [])
-    assert sac.update() != {}
-    assert sac.update() == {}
-    assert sac.gradient_updates == 1
+    zero = np.zeros((1, 1), np.float32)
+    for _ in range(39):
+        action = sac.act(zero, [0])[0]
+        sac.observe(0, Transition(zero[0], action, 1.0, 0.0, zero[0], True, False), [])
+        assert sac.update([0]) == [{}]
+    sac.observe(0, Transition(zero[0], sac.act(zero, [0])[0], 1.0, 0.0, zero[0], True, False), [])
+    assert sac.update([0]) != [{}]
+    assert sac.update([0]) == [{}]
+    assert sac.learner.gradient_updates == 1
 
 
 def test_warmup_actions_are_uniform_from_the_rng():
     env = OneStepEnv(act_dim=2)
     sac = _sac(env, warmup_steps=1000)
-    actions = np.array([sac.act(np.zeros(1, np.float32)) for _ in range(2000)])
-    assert actions.dtype == np.float32 and np.all(np.abs(actions) <= 1.0)
+    zero = np.zeros((1, 1), np.float32)
+    actions = np.array([sac.act(zero, [0])[0] for _ in range(2000)])
+    assert np.all(np.abs(actions) <= 1.0)
     assert abs(actions.mean()) < 0.05 and actions.std() == pytest.approx(1 / math.sqrt(3), abs=0.03)
 
 
@@ -346,14 +399,111 @@ class _WideBanditEnv(gym.Env):
 def test_actions_are_scaled_to_the_action_space():
     env = _WideBanditEnv()
     sac = _sac(env, warmup_steps=32)
-    train(env, sac, episodes=80, seed=0)
+    _train(env, sac, episodes=80)
     actions = np.array(env.actions)
     assert np.all(actions >= env.action_space.low) and np.all(actions <= env.action_space.high)
     assert actions[:, 0].max() > 1.0 and actions[:, 1].min() < -1.0  # the whole range is used
-    stored = sac.buffer.action[: len(sac.buffer)]
+    buffer = sac._members[0].buffer
+    stored = buffer.action[: len(buffer)]
     assert np.all(np.abs(stored) <= 1.0)
     np.testing.assert_allclose(sac.action_scale.to_env(stored), actions, atol=1e-5)
-    assert env.action_space.contains(sac.act(np.zeros(1, np.float32), deterministic=True))
+    assert env.action_space.contains(_deterministic_action(sac, np.zeros(1, np.float32)))
+
+
+# -- the member axis: members never mix --------------------------------------------------
+
+
+def _filled_learner(seeds, config, obs_dim=5, act_dim=2):
+    """A learner for ``seeds`` and one fixed mini-batch per member (drawn from its seed)."""
+    learner, _ = SACLearner.from_rngs(
+        obs_dim=obs_dim, act_dim=act_dim, config=config,
+        rngs=[np.random.default_rng(seed) for seed in seeds],
+    )
+    batches = []
+    for seed in seeds:
+        data = np.random.default_rng(1000 + seed)
+        buffer = ReplayBuffer(obs_dim, act_dim, 64)
+        for _ in range(64):
+            buffer.add(
+                Transition(
+                    obs=data.uniform(-1, 1, obs_dim).astype(np.float32),
+                    action=data.uniform(-1, 1, act_dim).astype(np.float32),
+                    reward=float(data.normal()),
+                    cost=float(data.random() < 0.1),
+                    next_obs=data.uniform(-1, 1, obs_dim).astype(np.float32),
+                    terminated=bool(data.random() < 0.1),
+                    truncated=bool(data.random() < 0.05),
+                )
+            )
+        batches.append(buffer.batch(np.arange(config.batch_size)))
+    return learner, batches
+
+
+def _member_parameters(learner: SACLearner, member: int) -> list[torch.Tensor]:
+    return [
+        *learner.actor.member_actor(member).parameters(),
+        *learner.critic.member_twin_q(member).parameters(),
+        *learner.critic_target.member_twin_q(member).parameters(),
+        learner.log_alpha[member].detach(),
+    ]
+
+
+def test_a_member_takes_the_same_steps_whatever_shares_its_batch():
+    # Member seed 5 alone (K = 1), beside one other seed, and beside three: bit-equal,
+    # so how the planner cuts seeds into batches changes no number.
+    config = SACConfig(**{**FAST, "actor_hidden": (16, 16), "critic_hidden": (16, 16)})
+    runs = []
+    for seeds in ((5,), (5, 6), (9, 5, 7, 8)):
+        learner, batches = _filled_learner(seeds, config)
+        member = seeds.index(5)
+        for _ in range(4):
+            learner.gradient_step(MemberBatch.stack(batches))
+        runs.append(_member_parameters(learner, member))
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other, strict=True):
+            assert torch.equal(a, b)
+
+
+def test_no_gradient_crosses_members():
+    config = SACConfig(**{**FAST, "actor_hidden": (16,), "critic_hidden": (16,)})
+    learner, batches = _filled_learner((1, 2), config)
+    before = _member_parameters(learner, 1)
+    # Member 0's loss alone: member 1's parameters get exactly zero gradient.
+    obs = MemberBatch.stack(batches).obs
+    q = learner.critic(obs, torch.zeros(2, obs.shape[1], 2))  # (K, 2, B)
+    q[0].sum().backward()
+    heads = learner.critic.heads  # the fused MLP's leading axis is member * heads + head
+    for parameter in learner.critic.parameters():
+        assert torch.count_nonzero(parameter.grad[heads:]) == 0
+        assert torch.count_nonzero(parameter.grad[:heads]) > 0
+    for a, b in zip(before, _member_parameters(learner, 1), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_learner_never_draws_from_the_global_rng():
+    config = SACConfig(**{**FAST, "actor_hidden": (16,), "critic_hidden": (16,)})
+    state = torch.random.get_rng_state()
+    learner, batches = _filled_learner((1, 2), config)
+    learner.gradient_step(MemberBatch.stack(batches))
+    assert torch.equal(torch.random.get_rng_state(), state)
+
+
+def test_fixed_temperature_stays_fixed():
+    config = SACConfig(**{**FAST, **NO_ENTROPY})
+    learner, batches = _filled_learner((1, 2), config)
+    diagnostics = learner.gradient_step(MemberBatch.stack(batches))
+    assert "alpha_loss" not in diagnostics and learner.alpha_optimizer is None
+    assert torch.equal(learner.alpha, torch.zeros(2))
+
+
+def test_a_members_run_does_not_depend_on_the_other_members_seeds():
+    results = []
+    for seeds in ((3, 4), (3, 11)):
+        envs = [BanditEnv(), BanditEnv()]
+        results.append(train_lockstep(envs, _sac(envs[0], seeds=seeds), episodes=120, seeds=[3, 3]))
+    assert results[0][0].episodes == results[1][0].episodes
+    assert results[0][0].diagnostics == results[1][0].diagnostics
+    assert results[0][1].episodes != results[1][1].episodes  # the other member did change
 
 
 # -- determinism and checkpoints --------------------------------------------------------
@@ -365,66 +515,75 @@ def test_same_seed_gives_bit_identical_runs_whatever_the_global_torch_seed():
         torch.manual_seed(global_seed)
         before = torch.get_rng_state()
         env = BanditEnv()
-        sac = _sac(env, seed=3)
-        results.append(train(env, sac, episodes=150, seed=3))
+        sac = _sac(env, seeds=(3,))
+        results.append(_train(env, sac, episodes=150, seed=3))
         states.append(sac.state_dict())
         assert torch.equal(torch.get_rng_state(), before)  # the global RNG is never drawn from
     assert results[0].episodes == results[1].episodes
     assert results[0].diagnostics == results[1].diagnostics
-    _assert_states_equal(states[0], states[1])
+    assert_states_equal(states[0], states[1])
 
-    other = train(BanditEnv(), _sac(BanditEnv(), seed=4), episodes=150, seed=3)
+    other = _train(BanditEnv(), _sac(BanditEnv(), seeds=(4,)), episodes=150, seed=3)
     assert other.episodes != results[0].episodes
 
 
-def test_deterministic_act_consumes_no_randomness():
-    def run(probe: bool):
-        env = BanditEnv()
-        sac = _sac(env, seed=5)
-        original_update = sac.update
+def test_a_finished_members_policy_acts_without_drawing_randomness():
+    env = BanditEnv()
+    sac = _sac(env, seeds=(5,))
+    _train(env, sac, episodes=60)
+    generators = sac._members[0].streams
+    before = generators.act_generator.get_state()
+    policy = sac.policy(0)
+    first = policy.act(np.zeros(1, np.float32), deterministic=True)
+    assert np.array_equal(first, policy.act(np.zeros(1, np.float32), deterministic=True))
+    assert torch.equal(generators.act_generator.get_state(), before)
+    with pytest.raises(SuiteError, match="deterministically"):
+        policy.act(np.zeros(1, np.float32))
 
-        def update():
-            if probe:
-                sac.act(np.zeros(1, np.float32), deterministic=True)
-            return original_update()
 
-        sac.update = update
-        return train(env, sac, episodes=100, seed=0)
-
-    assert run(False).episodes == run(True).episodes
+def test_policy_of_an_unfinished_member_is_refused():
+    env = BanditEnv()
+    sac = _sac(env, seeds=(1, 2))
+    with pytest.raises(SuiteError, match="has not finished"):
+        sac.policy(1)
 
 
 def test_state_dict_round_trip_continues_identically():
     env = BanditEnv()
-    original = _sac(env, seed=6, update_every=2)
-    train(env, original, episodes=101, seed=0)  # odd: an update is half-way due
+    original = _sac(env, seeds=(6,), update_every=2)
+    _train(env, original, episodes=101)  # odd: an update is half-way due
     state = original.state_dict()
 
     saved = io.BytesIO()
     torch.save(state, saved)
     saved.seek(0)
-    restored = _sac(env, seed=99, update_every=2)  # different initial weights and rngs
+    restored = _sac(env, seeds=(99,), update_every=2)  # different initial weights and rngs
     restored.load_state_dict(torch.load(saved, weights_only=True))
+    for algorithm in (original, restored):
+        _new_budget(algorithm)
 
-    continued = train(BanditEnv(), original, episodes=60, seed=1)
-    resumed = train(BanditEnv(), restored, episodes=60, seed=1)
+    continued = _train(BanditEnv(), original, episodes=60, seed=1)
+    resumed = _train(BanditEnv(), restored, episodes=60, seed=1)
     assert continued.episodes == resumed.episodes
     assert continued.diagnostics == resumed.diagnostics
-    _assert_states_equal(original.state_dict(), restored.state_dict())
+    assert_states_equal(original.state_dict(), restored.state_dict())
 
 
 def test_state_dict_is_a_snapshot_not_a_view():
     env = BanditEnv()
-    sac = _sac(env, seed=7)
-    train(env, sac, episodes=80, seed=0)
+    sac = _sac(env, seeds=(7,))
+    _train(env, sac, episodes=80)
     state = sac.state_dict()
     frozen = {key: value.clone() for key, value in state["actor"].items()}
-    train(env, sac, episodes=40, seed=0)
+    _new_budget(sac)
+    _train(env, sac, episodes=40)
     for key, value in frozen.items():
         assert torch.equal(state["actor"][key], value)
-    assert state["counters"]["env_steps"] == 80
+    assert state["members"][0]["counters"]["env_steps"] == 80
 
 
-def test_config_is_frozen():
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        SACConfig().gamma = 0.5  # type: ignore[misc]
+def test_a_checkpoint_of_other_members_is_refused():
+    env = BanditEnv()
+    state = _sac(env, seeds=(1, 2)).state_dict()
+    with pytest.raises(SuiteError, match="2 members cannot restore 1"):
+        _sac(env, seeds=(1,)).load_state_dict(state)

@@ -1,4 +1,5 @@
-"""Seed-batched SAC training (suite.batched): member k is the unbatched run with its seed.
+"""The lockstep trainer (suite.batched): member k of a seed batch is the run with seed k,
+bit for bit, whatever shares its batch; one seed alone is a batch of one.
 
 Two tasks: test copies of nav2d (2 held-out episodes instead of 20, to stay
 fast) and a tiny env whose episode lengths are drawn per seed, so members
@@ -8,7 +9,6 @@ finish their budgets at different steps and the finished-member path runs.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import ClassVar
 
 import gymnasium as gym
@@ -18,7 +18,7 @@ import torch
 
 import suite.batched
 import suite.runner
-from algos.batched_sac import SeedBatchedSAC
+from algos.sac import SAC
 from suite.batched import check_seed_batch, train_seed_batched
 from suite.errors import InvalidActionError, SuiteError
 from suite.registry import TASKS, register_task
@@ -107,43 +107,6 @@ def _jobs(task: str, seeds, overrides=TINY_SAC, episodes=None) -> list[Job]:
     return [Job(task, "sac", seed, episodes=episodes, overrides=overrides) for seed in seeds]
 
 
-# Diagnostics compared more loosely, and why: CVPO's E-step dual is solved by SLSQP,
-# whose stopping point moves with rounding-level changes of its inputs (an unbatched
-# run with its critics scaled by 1 + 1e-7 moves as much; tests/algos/test_batched_cvpo.py):
-# (rel, abs) per key.
-LOOSE_DIAGNOSTICS = {
-    "cvpo": {
-        "dual_iterations": (0.0, 1.0),
-        "alpha_sigma": (1e-3, 1e-2),
-        **{key: (1e-2, 1e-3)
-           for key in ("eta", "lam", "e_step_kl", "weights_entropy", "weighted_q_cost")},
-    },
-}
-
-
-def _assert_results_close(batched, unbatched, rtol=1e-4, atol=1e-5, loose=None):
-    """Equal lengths and flags; returns, costs and diagnostics to float32 rounding
-    (the keys of ``loose`` within their own (rel, abs))."""
-    loose = loose or {}
-    assert len(batched.episodes) == len(unbatched.episodes)
-    for mine, theirs in zip(batched.episodes, unbatched.episodes):
-        assert (mine.episode, mine.length, mine.total_steps, mine.success) == (
-            theirs.episode,
-            theirs.length,
-            theirs.total_steps,
-            theirs.success,
-        )
-        assert math.isclose(mine.episode_return, theirs.episode_return, rel_tol=rtol, abs_tol=atol)
-        assert math.isclose(mine.episode_cost, theirs.episode_cost, rel_tol=rtol, abs_tol=atol)
-    assert len(batched.diagnostics) == len(unbatched.diagnostics)
-    for mine, theirs in zip(batched.diagnostics, unbatched.diagnostics):
-        assert mine.keys() == theirs.keys()
-        for key in mine:
-            rel, tolerance = loose.get(key, (rtol, atol))
-            assert math.isclose(mine[key], theirs[key], rel_tol=rel, abs_tol=tolerance), key
-    assert batched.env_steps == unbatched.env_steps
-
-
 class _RecordingEnv(gym.Wrapper):
     """Keeps the seed of every reset and the layout it returned."""
 
@@ -174,13 +137,13 @@ def _same_layout(a, b) -> bool:
     )
 
 
-# -- member k is the unbatched run with seed k ---------------------------------------
+# -- member k is the run with seed k, bit for bit ---------------------------------------
 
 
-def test_warmup_episodes_and_layouts_equal_the_unbatched_runs(monkeypatch):
-    """Warm-up longer than the budget (2 nav2d episodes <= 600 steps < 1000): no member
-    learns, so member k's records, held-out evaluation (its initial network) and every
-    layout it meets equal execute()'s for seed k bit for bit."""
+def test_members_meet_the_layouts_and_records_of_their_seeds_run(monkeypatch):
+    """Member k's records, held-out evaluation and every layout it meets equal
+    execute()'s for seed k (a batch of one) bit for bit; envs are seeded at their first
+    reset only, the training env with seeds.env, the evaluation env with seeds.evaluation."""
     make_env = suite.runner.make_env
     monkeypatch.setattr(_RecordingEnv, "made", [])
 
@@ -190,7 +153,7 @@ def test_warmup_episodes_and_layouts_equal_the_unbatched_runs(monkeypatch):
     monkeypatch.setattr(suite.runner, "make_env", recording)
     monkeypatch.setattr(suite.batched, "make_env", recording)
     seeds = (0, 1, 2)
-    jobs = _jobs("nav2d-batched-test", seeds, TINY_SAC + (("warmup_steps", 1000),), episodes=2)
+    jobs = _jobs("nav2d-batched-test", seeds, episodes=2)
     batched = train_seed_batched(jobs)
     batched_envs = list(_RecordingEnv.made)
     _RecordingEnv.made.clear()
@@ -199,10 +162,9 @@ def test_warmup_episodes_and_layouts_equal_the_unbatched_runs(monkeypatch):
 
     for job, mine, theirs in zip(jobs, batched, unbatched):
         assert mine.job == job
-        assert mine.episodes == theirs.episodes and len(mine.episodes) == 2
-        assert mine.diagnostics == theirs.diagnostics == [{}, {}]
-        assert mine.evals == theirs.evals and len(mine.evals) == 2
-        assert mine.env_steps == theirs.env_steps
+        assert _as_tuple(mine) == _as_tuple(theirs) and len(mine.episodes) == 2
+        assert all(mine.diagnostics) and len(mine.evals) == 2  # learning in both episodes
+        assert (mine.execution, theirs.execution) == ("seed-batch of 3", "single")
     # Members differ from each other (the comparison is not between copies).
     assert batched[0].episodes != batched[1].episodes
 
@@ -218,31 +180,10 @@ def test_warmup_episodes_and_layouts_equal_the_unbatched_runs(monkeypatch):
         assert [seed for seed, _ in env.resets[1:]] == [None] * (len(env.resets) - 1)
 
 
-def test_batched_learning_agrees_with_unbatched_runs_on_nav2d():
-    """The learning test (nav2d, tiny config, 2 seeds x 2 episodes of 300 steps, learning
-    from step 64: about 134 gradient steps per member): per member, every episode's
-    length and flags are equal and its return, cost and mean losses, alpha, entropy and
-    Q agree with execute()'s for that seed to rtol 1e-4. The batched products round
-    differently from the unbatched ones (about 1e-7 relative, see algos.common.ensemble),
-    so this is agreement to rounding, a stronger claim than statistical
-    indistinguishability; it cannot pass vacuously (diagnostics present in every
-    episode, members differ)."""
-    jobs = _jobs("nav2d-batched-test", (0, 1), episodes=2)
-    batched = train_seed_batched(jobs)
-    for job, mine in zip(jobs, batched):
-        theirs = execute(job)
-        assert all(diagnostics for diagnostics in theirs.diagnostics)
-        _assert_results_close(mine, theirs)
-        assert len(mine.evals) == len(theirs.evals) == 2
-        for a, b in zip(mine.evals, theirs.evals):
-            assert math.isclose(a.episode_return, b.episode_return, rel_tol=1e-4, abs_tol=1e-5)
-    assert batched[0].episodes[1].episode_return != batched[1].episodes[1].episode_return
-
-
-def test_members_finishing_at_different_steps_agree_with_unbatched_runs():
+def test_members_finishing_at_different_steps_equal_their_seeds_runs():
     """Episode lengths drawn per seed: members finish their 20 episodes at different
-    steps, and the rest keep learning; each member still agrees with its unbatched run
-    to rounding, over every episode, and stops at its own step count."""
+    steps, and the rest keep learning; each member still equals its seed's run alone,
+    over every episode, and stops at its own step count."""
     jobs = _jobs("random-length-test", (0, 1, 2))
     batched = train_seed_batched(jobs)
     steps = [result.env_steps for result in batched]
@@ -250,21 +191,18 @@ def test_members_finishing_at_different_steps_agree_with_unbatched_runs():
     for job, mine in zip(jobs, batched):
         theirs = execute(job)
         assert sum(1 for diagnostics in theirs.diagnostics if diagnostics) >= 10
-        _assert_results_close(mine, theirs)
-        for a, b in zip(mine.evals, theirs.evals):
-            assert math.isclose(a.episode_return, b.episode_return, rel_tol=1e-4, abs_tol=1e-5)
+        assert _as_tuple(mine) == _as_tuple(theirs)
 
 
-def test_one_member_several_gradient_steps_and_a_wider_action_box_agree():
-    """K = 1, two gradient steps per update (diagnostics averaged over them, as SAC's
-    update() does) and actions in [-2, 2]^2 (stored in the unit box): still the
-    unbatched run to rounding."""
+def test_several_gradient_steps_and_a_wider_action_box():
+    """Two gradient steps per update (diagnostics averaged over them) and actions in
+    [-2, 2]^2 (stored in the unit box): a member of two equals its seed's run alone."""
     overrides = TINY_SAC + (("gradient_steps", 2),)
-    (job,) = jobs = _jobs("random-length-wide-actions-test", (5,), overrides)
-    (mine,) = train_seed_batched(jobs)
-    theirs = execute(job)
-    assert sum(1 for diagnostics in theirs.diagnostics if diagnostics) >= 10
-    _assert_results_close(mine, theirs)
+    jobs = _jobs("random-length-wide-actions-test", (5, 6), overrides)
+    pair = train_seed_batched(jobs)
+    alone = execute(jobs[0])
+    assert sum(1 for diagnostics in alone.diagnostics if diagnostics) >= 10
+    assert _as_tuple(pair[0]) == _as_tuple(alone)
 
 
 # -- determinism and independence ------------------------------------------------------
@@ -322,7 +260,7 @@ def test_jobs_that_differ_in_more_than_the_seed_are_refused(other, message):
         check_seed_batch([first, other])
 
 
-def test_other_algorithms_and_empty_batches_are_refused():
+def test_unbatched_algorithms_and_empty_batches_are_refused():
     with pytest.raises(SuiteError, match="cannot be seed-batched"):
         check_seed_batch([Job("random-length-test", "ppo-lag", 0)])
     with pytest.raises(SuiteError, match="at least one job"):
@@ -330,14 +268,14 @@ def test_other_algorithms_and_empty_batches_are_refused():
 
 
 def test_a_non_finite_action_is_refused(monkeypatch):
-    act = SeedBatchedSAC.act
+    act = SAC.act
 
     def diverged(self, obs, active):
         actions = act(self, obs, active)
         actions[active[-1]] = np.nan
         return actions
 
-    monkeypatch.setattr(SeedBatchedSAC, "act", diverged)
+    monkeypatch.setattr(SAC, "act", diverged)
     with pytest.raises(InvalidActionError, match="non-finite action"):
         train_seed_batched(_jobs("random-length-test", (0, 1)))
 
@@ -347,35 +285,23 @@ def test_a_missing_cost_is_refused():
         train_seed_batched(_jobs("random-length-no-cost-test", (0, 1)))
 
 
-# -- every seed-batchable algorithm, through the trainer ---------------------------------
+# -- every batched algorithm, through the trainer -----------------------------------------
 
 
 @pytest.mark.parametrize("algorithm", suite.batched.seed_batched_algorithms())
-def test_every_batched_algorithm_agrees_with_its_unbatched_runs(algorithm):
-    """Through train_seed_batched (the registry's seed-batched class): three members
-    finishing at different steps, each agreeing with execute() for its seed to rounding
-    over all 20 episodes, learning in most of them."""
-    jobs = [Job("random-length-test", algorithm, seed, overrides=TINY[algorithm])
-            for seed in (0, 1, 2)]
-    batched = train_seed_batched(jobs)
-    assert len({result.env_steps for result in batched}) == 3
-    for job, mine in zip(jobs, batched):
-        theirs = execute(job)
-        assert sum(1 for diagnostics in theirs.diagnostics if diagnostics) >= 10
-        _assert_results_close(mine, theirs, loose=LOOSE_DIAGNOSTICS.get(algorithm))
-        assert mine.execution == "seed-batch of 3"
-
-
-@pytest.mark.parametrize("algorithm", suite.batched.seed_batched_algorithms())
-def test_a_members_run_does_not_depend_on_how_many_share_its_batch(algorithm):
-    """Seeds 0 and 1 in a batch of 2 and in a batch of 4: bit-equal runs, so a grid's
-    results do not depend on how the planner cut its batches (K >= 2; a single seed
-    runs unbatched, through suite.runner.execute)."""
+def test_every_batched_algorithm_gives_a_seed_the_same_run_in_any_batch(algorithm):
+    """Through the registry: seed 1 alone (execute: a batch of one), in a batch of two and
+    in a batch of four whose members finish at different steps: bit-equal records,
+    diagnostics and evaluations, so a run's numbers depend on its run key alone, not on
+    --seed-batch, --workers or how the planner cut the grid."""
     def batch(seeds):
         jobs = [Job("random-length-test", algorithm, seed, overrides=TINY[algorithm])
                 for seed in seeds]
         return train_seed_batched(jobs)
 
-    pair, four = batch((0, 1)), batch((0, 1, 2, 3))
-    assert [_as_tuple(result) for result in pair] == [_as_tuple(result) for result in four[:2]]
-    assert any(pair[0].diagnostics)
+    alone = execute(Job("random-length-test", algorithm, 1, overrides=TINY[algorithm]))
+    pair, four = batch((1, 0)), batch((2, 3, 0, 1))
+    assert len({result.env_steps for result in four}) > 1
+    assert _as_tuple(alone) == _as_tuple(pair[0]) == _as_tuple(four[3])
+    assert _as_tuple(pair[1]) == _as_tuple(four[2])
+    assert sum(1 for diagnostics in alone.diagnostics if diagnostics) >= 10

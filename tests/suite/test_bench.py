@@ -179,10 +179,8 @@ def test_every_learner_has_floor_rows_with_a_counted_floor(quick_run):
     for algorithm in seed_batched_algorithms():
         single = floors[(algorithm, "default")]["floor_ms_at_peak"]
         together = floors[(algorithm, batched)]["floor_ms_at_peak"]
-        if algorithm == "cvpo":  # its batched critics take the obs part once per state
-            assert together < members * single, algorithm
-        else:  # K members' products: K times one member's
-            assert together == pytest.approx(members * single, rel=0.02), algorithm
+        # One implementation at K = 1 and K: K members' products are K times one member's.
+        assert together == pytest.approx(members * single, rel=0.02), algorithm
     assert "## Floors" in printed
 
 

@@ -37,8 +37,7 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, algorithm):
 
     with pytest.raises(Interrupted):
         execute(job, _interrupt_after(4), options)  # checkpoints after 2 episodes, dies in the 4th
-    checkpoint = CheckpointDir(tmp_path).load(resolve(job).key, "test")
-    assert checkpoint is not None and len(checkpoint.train_state.result.episodes) == 2
+    assert CheckpointDir(tmp_path).episodes(resolve(job).key) == 2
 
     resumed = execute(job, None, options)
     assert resumed.episodes == uninterrupted.episodes
@@ -61,15 +60,17 @@ def test_checkpoint_of_another_code_version_is_not_resumed(tmp_path):
     with pytest.raises(Interrupted):
         execute(job, _interrupt_after(3), RunOptions(str(tmp_path), 1, code_version="old"))
     key = resolve(job).key
-    assert CheckpointDir(tmp_path).load(key, "old") is not None
-    assert CheckpointDir(tmp_path).load(key, "new") is None
-    assert not CheckpointDir(tmp_path).path(key).exists()  # removed, the run restarts
+    checkpoints = CheckpointDir(tmp_path)
+    assert checkpoints.batch_of(key) is not None  # sac trains as a batch of one
+    assert checkpoints.load_batch([key], "old") is not None
+    assert checkpoints.load_batch([key], "new") is None
+    assert checkpoints.batch_of(key) is None  # removed, the run restarts
 
 
 def test_unreadable_checkpoint_restarts_the_run(tmp_path):
     job = _short("nav2d", "sac")
     key = resolve(job).key
-    path = CheckpointDir(tmp_path).path(key)
+    path = CheckpointDir(tmp_path).batch_path([key])  # sac trains as a batch of one
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(b"truncated")
     result = execute(job, None, RunOptions(str(tmp_path), 2, code_version="test"))

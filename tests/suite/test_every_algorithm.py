@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from suite.batched import train_lockstep
 from suite.registry import ALGORITHMS
 from suite.rollout import train
 from suite.runner import Job, make_env, resolve
@@ -32,11 +33,18 @@ def test_short_run_learns_with_finite_diagnostics(task, algorithm, variant):
     torch.set_num_threads(1)
     resolved = resolve(Job(task, algorithm, 0, variant, episodes=1, overrides=TINY[algorithm]))
     env = make_env(resolved.task)
-    agent = resolved.algorithm_class(
-        observation_space=env.observation_space, action_space=env.action_space,
-        task=resolved.task, config=resolved.config, rng=np.random.default_rng(0),
-    )
-    result = train(env, agent, episodes=1, seed=0)
+    spaces = {"observation_space": env.observation_space, "action_space": env.action_space}
+    if ALGORITHMS.get(algorithm).batched:  # a member axis: one seed is K = 1
+        agent = resolved.algorithm_class(
+            **spaces, task=resolved.task, config=resolved.config,
+            rngs=[np.random.default_rng(0)],
+        )
+        (result,) = train_lockstep([env], agent, episodes=1, seeds=[0])
+    else:
+        agent = resolved.algorithm_class(
+            **spaces, task=resolved.task, config=resolved.config, rng=np.random.default_rng(0),
+        )
+        result = train(env, agent, episodes=1, seed=0)
     (diagnostics,) = result.diagnostics
     assert diagnostics, "the algorithm never learned in a 300-step episode"
     bad = {key: value for key, value in diagnostics.items() if not math.isfinite(value)}
