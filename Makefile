@@ -7,7 +7,7 @@ DB ?= results/suite.db
 OUT ?= results/leaderboard
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-all bench clean
+.PHONY: setup run test test-all test-other-kernels bench clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,14 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
+
+# The tests that compare two float paths, on the kernels of another CPU (ATen's default
+# ones, the pins of suite/numerics.py off): a tolerance that holds on one CPU only fails
+# here. The golden runs skip themselves (they hold for the pinned kernels).
+FLOAT_PATH_TESTS := tests/algos tests/envs/test_nav2d.py tests/envs/test_geometry.py \
+	tests/suite/test_batched_training.py tests/golden
+test-other-kernels: $(STAMP)
+	SUITE_NUMERICS=native ATEN_CPU_CAPABILITY=default $(BIN)/python -m pytest -q $(FLOAT_PATH_TESTS)
 
 # Env, update and training throughput in one run, as ratios to a baseline measured in it
 # (a few minutes); writes leaderboard/bench/bench.csv and bench.md.
