@@ -48,6 +48,9 @@ asserted on in tests.
 - **floor** (``floor`` rows): each learner's update time against the time
   its matrix products alone would take at this CPU's sustained rate
   (:mod:`suite.bench_floor`); times, with no baseline ratio.
+- **numerics** (``numerics`` rows): a few learners' update speed with the
+  pinned kernels of :mod:`suite.numerics` against this CPU's own, in paired
+  fresh processes (:mod:`suite.bench_numerics`); ratios, no baseline ratio.
 
 Torch runs on one thread, as the runner sets it for every job.
 """
@@ -81,7 +84,7 @@ from suite.runner import Job, code_version, make_env, resolve
 from suite.seeding import run_seeds
 from suite.types import EpisodeRecord, Transition
 
-SECTIONS = ("envs", "algos", "train", "batch", "floor")
+SECTIONS = ("envs", "algos", "train", "batch", "floor", "numerics")
 BASELINE_ENV_ID = "SafeNav2D-v0"
 BENCH_TASK = "nav2d"
 CSV_COLUMNS = ("kind", "name", "variant", "metric", "median", "unit", "ratio_to_baseline",
@@ -554,6 +557,13 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
                 "floor", f"{algorithm_id}: {budget.batch_members} seeds' update against their floor",
                 lambda algorithm_id=algorithm_id: measure_batched_floor(
                     algorithm_id, budget, rates.get())))
+    if "numerics" in sections:
+        from suite.bench_numerics import NUMERICS_IDS, measure_pinning_cost
+
+        for algorithm_id in NUMERICS_IDS:
+            measurements.append(Measurement(
+                "numerics", f"{algorithm_id}: pinned numerics against native kernels",
+                lambda algorithm_id=algorithm_id: measure_pinning_cost(algorithm_id, budget)))
     return measurements, skipped
 
 
@@ -671,6 +681,7 @@ SECTION_TITLES = {
     "train": f"Training: env steps per second of suite.rollout.train on {BENCH_TASK}, learning included",
     "batch": "Seed batches: time of K seeds trained as one batched ensemble / time of one seed",
     "floor": "Floors: one learned update against the time of its matrix products at this CPU's rate",
+    "numerics": "Numerics: updates/s with the pinned kernels (suite.numerics) / with this CPU's own",
 }
 
 

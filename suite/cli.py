@@ -5,7 +5,7 @@
     suite run --protocol main [--dry-run] [--backend ray [--address ADDR]]
     suite status [--protocol main] [--db PATH]
     suite leaderboard [--protocol main] [--db PATH] [--out DIR]
-    suite bench [--quick] [--only envs,algos,train,batch,floor] [--out DIR]
+    suite bench [--quick] [--only envs,algos,train,batch,floor,numerics] [--out DIR]
 
 Every user error is one line on stderr naming the problem and the fix (exit 2).
 """
@@ -114,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--repeats", type=int, metavar="K",
                        help="repeats per figure (default: envs and updates 5, training 3)")
     bench.add_argument("--only", metavar="SECTIONS",
-                       help="a comma list of envs, algos, train, batch, floor (default: all)")
+                       help="a comma list of envs, algos, train, batch, floor, numerics (default: all)")
     bench.add_argument("--out", default="leaderboard/bench",
                        help="directory of bench.csv and bench.md (default leaderboard/bench)")
     return parser

@@ -94,7 +94,7 @@ def test_values_are_finite_positive_and_ratios_are_value_over_baseline(quick_run
         median, ratio = float(row["median"]), float(row["ratio_to_baseline"])
         assert math.isfinite(median) and median > 0, row
         assert int(row["repeats"]) >= 1
-        if row["kind"] in ("batch", "floor"):  # ratios and times: no baseline ratio
+        if row["kind"] in ("batch", "floor", "numerics"):  # ratios and times: no baseline ratio
             assert math.isnan(ratio), row
             continue
         # Both rounded to 6 significant digits in the file.
@@ -210,3 +210,14 @@ def test_flop_count_of_known_products_is_exact():
         work()
     expected = 3 * 2 * 256 * 23 * 64 + 3 * 2 * 5 * 256 * 64 * 64
     assert counter.flops == reference.get_total_flops() == expected
+
+
+def test_the_pinning_cost_compares_a_pinned_and_a_native_process():
+    from suite.bench_numerics import measure_pinning_cost, updates_per_second
+
+    rate, capability = updates_per_second("sac", bench.QUICK_BUDGET, pinned=True)
+    assert rate > 0 and capability == "AVX2"
+    (row,) = measure_pinning_cost("sac", bench.QUICK_BUDGET)
+    assert (row.kind, row.metric, row.relative) == ("numerics", "update_speed_ratio", False)
+    assert len(row.rates) == 1 and math.isfinite(row.median) and row.median > 0
+    assert "pinned (AVX2 kernels)" in row.note

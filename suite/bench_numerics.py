@@ -1,0 +1,101 @@
+"""`suite bench`'s ``numerics`` section: what the pinned kernels (suite.numerics) cost.
+
+The libraries choose their kernels as they load, so the two settings cannot
+share a process: each repeat starts two fresh processes, one with the pins
+and one with ``SUITE_NUMERICS=native`` (this CPU's own kernels: its widest
+ATen and NumPy vectors, MKL's automatic branch), alternating which goes
+first, and each measures the learner's updates/s as the ``algos`` section
+does. The row's figure is the median of the paired ratios pinned / native:
+1 means pinning is free, 0.7 that a pinned update runs at 70 % of the native
+speed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+from typing import TYPE_CHECKING
+
+from suite.numerics import MODE_VARIABLE, PINNED_ENVIRONMENT
+
+if TYPE_CHECKING:
+    from suite.bench import Budget, Row
+
+# The learners whose updates are timed: the shortest off-policy one, the study's
+# method, and an on-policy one (the rest share their kernels).
+NUMERICS_IDS = ("sac", "ds-ahp-sac", "ppo-lag")
+
+
+def _child_environment(pinned: bool) -> dict[str, str]:
+    environment = {
+        name: value for name, value in os.environ.items()
+        if name not in PINNED_ENVIRONMENT and name != MODE_VARIABLE
+    }
+    if not pinned:
+        environment[MODE_VARIABLE] = "native"
+    return environment  # the pinned child pins itself on `import suite`
+
+
+def updates_per_second(algorithm_id: str, budget: Budget, *, pinned: bool) -> tuple[float, str]:
+    """(median updates/s, torch's CPU capability) of ``algorithm_id`` in a fresh process."""
+    arguments = json.dumps({
+        "algorithm": algorithm_id,
+        "update_repeats": budget.update_repeats,
+        "update_seconds": budget.update_seconds,
+        "update_episode_steps": budget.update_episode_steps,
+    })
+    finished = subprocess.run(
+        [sys.executable, "-m", "suite.bench_numerics", arguments],
+        env=_child_environment(pinned), capture_output=True, text=True, check=False,
+    )
+    if finished.returncode != 0:
+        raise RuntimeError(f"the {'pinned' if pinned else 'native'} bench process of "
+                           f"{algorithm_id} failed:\n{finished.stderr[-2000:]}")
+    measured = json.loads(finished.stdout.strip().splitlines()[-1])
+    return measured["updates_per_second"], measured["capability"]
+
+
+def measure_pinning_cost(algorithm_id: str, budget: Budget) -> list[Row]:
+    from suite.bench import Row
+
+    ratios, pinned_rates, native_rates = [], [], []
+    capabilities = {}
+    for repeat in range(max(budget.update_repeats, 1)):
+        order = (True, False) if repeat % 2 == 0 else (False, True)
+        rate = {}
+        for pinned in order:
+            rate[pinned], capabilities[pinned] = updates_per_second(
+                algorithm_id, budget, pinned=pinned)
+        pinned_rates.append(rate[True])
+        native_rates.append(rate[False])
+        ratios.append(rate[True] / rate[False])
+    note = (f"paired fresh processes; pinned ({capabilities[True]} kernels) "
+            f"{statistics.median(pinned_rates):,.1f} updates/s, native "
+            f"({capabilities[False]}) {statistics.median(native_rates):,.1f}")
+    return [Row("numerics", algorithm_id, "pinned vs native", "update_speed_ratio",
+                "x native", tuple(ratios), note, relative=False)]
+
+
+def _main(arguments: str) -> None:
+    import dataclasses
+
+    import torch
+
+    import suite  # noqa: F401  (pins, unless SUITE_NUMERICS=native)
+    from suite.bench import DEFAULT_BUDGET, measure_updates
+
+    settings = json.loads(arguments)
+    algorithm_id = settings.pop("algorithm")
+    torch.set_num_threads(1)
+    budget = dataclasses.replace(DEFAULT_BUDGET, **settings)
+    updates = next(row for row in measure_updates(algorithm_id, budget)
+                   if row.metric == "updates_per_second")
+    print(json.dumps({"updates_per_second": updates.median,
+                      "capability": torch.backends.cpu.get_cpu_capability()}))
+
+
+if __name__ == "__main__":
+    _main(sys.argv[1])
