@@ -113,8 +113,8 @@ Why the code is shaped so (K members, B states, S and S' samples, A action dims)
   (A, A, K, B) so that it is elementwise work over K * B states; J is
   evaluated exactly from the weights' statistics of the samples, and what
   depends only on pi_old is computed once per update (:class:`OldPolicyTerms`);
-- the Adams are :func:`~algos.common.ensemble.member_adam` (single-tensor,
-  elementwise), not the fused kernel, whose rounding made a member depend on K.
+- each network is one flat buffer stepped by torch's fused Adam, padded so
+  that a member's rounding does not depend on K (:mod:`algos.common.flat`).
 """
 
 from __future__ import annotations
@@ -142,9 +142,8 @@ from algos.common.ensemble import (
     _activation_name,
     _leaves_global_rng,
     build_members,
-    member_adam,
-    polyak_update_,
 )
+from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.networks import (
     ActionScale,
     Activation,
@@ -153,6 +152,7 @@ from algos.common.networks import (
     mlp,
     target_copy,
 )
+from algos.common.products import batched_affine, product_into
 from algos.common.sac_family import (
     TWIN_AGGREGATIONS,
     MemberBatch,
@@ -795,7 +795,7 @@ class BatchedCholeskyGaussianActor(nn.Module):
     def heads(self, obs: torch.Tensor) -> torch.Tensor:
         """The fused head's outputs (K, B, A + A (A + 1) / 2), before tanh and softplus."""
         features = obs if self.trunk is None else self.trunk(obs)  # (K, B, features)
-        return torch.baddbmm(self.head.bias, features, self.head.weight)
+        return batched_affine(features, self.head.weight, self.head.bias)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The mean (K, B, A) and the Cholesky factor L (K, B, A, A) of each member's pi(.|s)."""
@@ -1011,7 +1011,9 @@ def _head_values(
     function = _activation_function(activation)
     fused_relu = activation == "relu"
     first_weight, first_bias = layers[0]
-    per_state = torch.addmm(first_bias, obs, first_weight[:obs_dim])  # (N, width) W_obs s + b
+    per_state = product_into(
+        obs, first_weight[:obs_dim], obs.new_empty(obs.shape[0], first_weight.shape[1])
+    ).add_(first_bias)  # (N, width) W_obs s + b
     action_weight = first_weight[obs_dim:]  # (A, width)
     flat_actions = actions.reshape(states * samples, act_dim)
     result = obs.new_empty(states, samples)
@@ -1029,12 +1031,14 @@ def _head_values(
     ):
         count = chunk_actions.shape[0]
         if last == 0:
-            hidden = torch.mm(chunk_actions, action_weight)
+            hidden = product_into(
+                chunk_actions, action_weight, chunk_actions.new_empty(count, action_weight.shape[1])
+            )
             hidden.view(chunk_states.shape[0], samples, -1).add_(chunk_states.unsqueeze(1))
             chunk_result.copy_(hidden[:, 0])
             continue
         out = buffers[0] if count == rows_per_chunk else buffers[0][:count]
-        hidden = torch.mm(chunk_actions, action_weight, out=out)  # (rows, width) W_act clip(a)
+        hidden = product_into(chunk_actions, action_weight, out)  # (rows, width) W_act clip(a)
         by_state = hidden.view(chunk_states.shape[0], samples, -1)
         if fused_relu:  # one pass instead of an add and a ReLU
             _add_relu_(by_state, chunk_states.unsqueeze(1))
@@ -1043,11 +1047,11 @@ def _head_values(
         for index in range(1, last):
             weight, bias = layers[index]
             out = buffers[index] if count == rows_per_chunk else buffers[index][:count]
-            hidden = torch.mm(hidden, weight, out=out)
+            hidden = product_into(hidden, weight, out)
             hidden = _add_relu_(hidden, bias) if fused_relu else function(hidden.add_(bias))
         # the output layer without its bias (a matrix-vector product, faster than
         # addmv here); the bias is added once, below
-        torch.mv(hidden, output_weight, out=chunk_result)
+        product_into(hidden, output_weight, chunk_result)
     if last > 0:
         result.add_(layers[last][1])
     return result
@@ -1209,28 +1213,25 @@ class CVPOLearner:
         self.actor_target = target_copy(self.actor)  # pi_old
         self.critic_target = target_copy(self.critic)
         self.cost_critic_target = target_copy(self.cost_critic)
-        self._sources = [
-            *self.critic.parameters(),
-            *self.cost_critic.parameters(),
-            *self.actor.parameters(),
+        # Each network one flat buffer (algos.common.flat): one fused Adam call per
+        # network, one zeroing and one target lerp per network and step. Adam is
+        # elementwise, so over the stacked members it is K independent Adams.
+        self._actor_flat = FlatParameters(self.actor.parameters())
+        self._critic_flat = FlatParameters(self.critic.parameters())
+        self._cost_critic_flat = FlatParameters(self.cost_critic.parameters())
+        self._target_pairs = [
+            (FlatParameters(target.parameters(), gradients=False), source)
+            for target, source in (
+                (self.critic_target, self._critic_flat),
+                (self.cost_critic_target, self._cost_critic_flat),
+                (self.actor_target, self._actor_flat),
+            )
         ]
-        self._targets = [
-            *self.critic_target.parameters(),
-            *self.cost_critic_target.parameters(),
-            *self.actor_target.parameters(),
-        ]
-        # One Adam per network over the stacked tensors is K independent Adams
-        # (elementwise; member_adam keeps a member's rounding independent of K).
-        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
-        # Both critics in one Adam, a parameter group each (their own learning rates):
-        # Adam is per parameter, so this is two Adams in one call.
-        self.critic_optimizer = member_adam(
-            [
-                {"params": list(self.critic.parameters()), "lr": config.critic_lr},
-                {"params": list(self.cost_critic.parameters()), "lr": config.cost_critic_lr},
-            ]
+        self.actor_optimizer = flat_adam((self._actor_flat, config.actor_lr))
+        # Both critics in one Adam, a group each (their own learning rates).
+        self.critic_optimizer = flat_adam(
+            (self._critic_flat, config.critic_lr), (self._cost_critic_flat, config.cost_critic_lr)
         )
-        self._critic_parameters = [*self.critic.parameters(), *self.cost_critic.parameters()]
         # (4.6e) duals per member, warm-started from update to update.
         self.eta = [float(config.initial_eta)] * self.members
         self.lam = [float(config.initial_lam)] * self.members
@@ -1339,7 +1340,8 @@ class CVPOLearner:
         cost_q = self.cost_critic(batch.obs, batch.action)  # (K, 2, B)
         loss_critic = twin_critic_loss(q, target_reward)  # (K,)
         loss_cost_critic = twin_critic_loss(cost_q, target_cost)  # (K,)
-        zero_gradients(self._critic_parameters)
+        self._critic_flat.zero_grad()
+        self._cost_critic_flat.zero_grad()
         (loss_critic.sum() + loss_cost_critic.sum()).backward()
         self.critic_optimizer.step()
 
@@ -1365,8 +1367,9 @@ class CVPOLearner:
             active,
         )
 
-        # (4.6k) targets: both critics' and pi_old, in one fused call
-        polyak_update_(self._targets, self._sources, config.tau)
+        # (4.6k) targets: both critics' and pi_old
+        for target, source in self._target_pairs:
+            flat_polyak_(target, source, config.tau)
 
         with torch.no_grad():
             e_step = {

@@ -94,9 +94,8 @@ from algos.common.ensemble import (
     BatchedQEnsemble,
     BatchedSquashedGaussianActor,
     build_members,
-    member_adam,
-    polyak_update_,
 )
+from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.lagrange import LagrangeMultiplier
 from algos.common.networks import (
     LOG_STD_MAX,
@@ -499,18 +498,22 @@ class DSAHPSACLearner:
         )
         self.critic_target = target_copy(self.critic)
         self._critic_parameters = list(self.critic.parameters())
-        self._target_parameters = list(self.critic_target.parameters())
-        # One Adam per network over the stacked tensors is K independent Adams, and
-        # one over both streams is one per stream (Adam is elementwise).
-        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
-        # alpha_k = exp(log_alpha[k]); Adam over the (K,) tensor is K scalar Adams.
+        # alpha_k = exp(log_alpha[k]), (K,).
         initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
         self.log_alpha = torch.full(
             (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
         )
+        # Each group one flat buffer (algos.common.flat): one fused Adam call, one
+        # zeroing and one target lerp per step. Adam is elementwise, so over the
+        # stacked members (and both streams) it is one Adam per member and stream.
+        self._actor_flat = FlatParameters(self.actor.parameters())
+        self._critic_flat = FlatParameters(self._critic_parameters)
+        self._target_flat = FlatParameters(self.critic_target.parameters(), gradients=False)
+        self.actor_optimizer = flat_adam((self._actor_flat, config.actor_lr))
+        self.critic_optimizer = flat_adam((self._critic_flat, config.critic_lr))
+        self._alpha_flat = FlatParameters([self.log_alpha]) if config.autotune_alpha else None
         self.alpha_optimizer = (
-            member_adam([self.log_alpha], lr=config.alpha_lr) if config.autotune_alpha else None
+            None if self._alpha_flat is None else flat_adam((self._alpha_flat, config.alpha_lr))
         )
         self.target_entropy = (
             -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
@@ -605,7 +608,7 @@ class DSAHPSACLearner:
         ``lam`` (K,) is each member's safety weight for this step (lambda_t, or its
         multiplier in no-ds); ``next_noise``, ``noise`` (K, B, act_dim) the draws of
         a' ~ pi(.|s') and a~ ~ pi(.|s); ``weights`` (K, B) or None. Gradients are
-        zeroed in place (``set_to_none=False``): the buffers are reused, not reallocated.
+        zeroed in place, one flat buffer per group (they are views of it).
         """
         config = self.config
         alpha = self.alpha  # (K,) fixed for this step
@@ -614,14 +617,14 @@ class DSAHPSACLearner:
         losses = self.critic_losses(
             batch, alpha=alpha, lam=lam, next_noise=next_noise, weights=weights
         )
-        self.critic_optimizer.zero_grad(set_to_none=False)
+        self._critic_flat.zero_grad()
         losses.total.sum().backward()
         self.critic_optimizer.step()
 
         # (4.2d) actor, through the updated critics (their weights frozen here)
         with frozen_parameters(self._critic_parameters):
             loss_actor, log_prob = self.actor_losses(batch.obs, alpha=alpha, lam=lam, noise=noise)
-            self.actor_optimizer.zero_grad(set_to_none=False)
+            self._actor_flat.zero_grad()
             loss_actor.sum().backward()
             self.actor_optimizer.step()
 
@@ -632,9 +635,9 @@ class DSAHPSACLearner:
             diagnostics["alpha_loss"] = temperature_loss(
                 self.log_alpha.detach(), log_prob, self.target_entropy
             )  # (K,) before the step
-            self.log_alpha.grad = temperature_gradient(log_prob, self.target_entropy)
+            self.log_alpha.grad.copy_(temperature_gradient(log_prob, self.target_entropy))
             self.alpha_optimizer.step()
-        polyak_update_(self._target_parameters, self._critic_parameters, config.tau)
+        flat_polyak_(self._target_flat, self._critic_flat, config.tau)
 
         head_means = losses.q.mean(dim=-1)  # (K, H)
         diagnostics.update(

@@ -39,9 +39,8 @@ from algos.common.ensemble import (
     BatchedQEnsemble,
     BatchedSquashedGaussianActor,
     build_members,
-    member_adam,
-    polyak_update_,
 )
+from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.networks import (
     ActionScale,
     SquashedGaussianActor,
@@ -120,22 +119,22 @@ class SACLearner:
             activation=config.activation,
         )
         self.critic_target = target_copy(self.critic)
-        self._critic_parameters = list(self.critic.parameters())
-        self._target_parameters = list(self.critic_target.parameters())
-        # One Adam per network over the stacked tensors is K independent Adams
-        # (elementwise; member_adam keeps a member's rounding independent of K).
-        self.actor_optimizer = member_adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
-
-        # alpha_k = exp(log_alpha[k]); Adam over the (K,) tensor is K scalar Adams.
+        # alpha_k = exp(log_alpha[k]), (K,).
         initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
         self.log_alpha = torch.full(
             (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
         )
+        # Each group one flat buffer (algos.common.flat): one fused Adam call, one
+        # zeroing and one target lerp per step; Adam is elementwise, so over the
+        # stacked members it is K independent Adams.
+        self._actor_flat = FlatParameters(self.actor.parameters())
+        self._critic_flat = FlatParameters(self.critic.parameters())
+        self._target_flat = FlatParameters(self.critic_target.parameters(), gradients=False)
+        self.actor_optimizer = flat_adam((self._actor_flat, config.actor_lr))
+        self.critic_optimizer = flat_adam((self._critic_flat, config.critic_lr))
+        self._alpha_flat = FlatParameters([self.log_alpha]) if config.autotune_alpha else None
         self.alpha_optimizer = (
-            member_adam([self.log_alpha], lr=config.alpha_lr)
-            if config.autotune_alpha
-            else None
+            None if self._alpha_flat is None else flat_adam((self._alpha_flat, config.alpha_lr))
         )
         self.target_entropy = (
             -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
@@ -165,8 +164,7 @@ class SACLearner:
     def gradient_step(self, batch: MemberBatch) -> dict[str, torch.Tensor]:
         """One SAC gradient step for every member; diagnostics are detached (K,) tensors.
 
-        Gradients are zeroed in place (``set_to_none=False``): the buffers are
-        reused from step to step instead of reallocated.
+        Gradients are zeroed in place, one flat buffer per group (they are views of it).
         """
         config = self.config
         alpha = self.alpha  # (K,) fixed for this step
@@ -188,7 +186,7 @@ class SACLearner:
             )  # (K, B)
         q = self.critic(batch.obs, batch.action)  # (K, 2, B)
         loss_critic = twin_critic_loss(q, target)  # (K,)
-        self.critic_optimizer.zero_grad(set_to_none=False)
+        self._critic_flat.zero_grad()
         loss_critic.sum().backward()
         self.critic_optimizer.step()
 
@@ -198,7 +196,7 @@ class SACLearner:
             q_pi = self.critic(batch.obs, action)  # (K, 2, B)
             min_q_pi = torch.minimum(q_pi[:, 0], q_pi[:, 1])  # (K, B)
             loss_actor = actor_loss(log_prob, min_q_pi, alpha[:, None])  # (K,)
-            self.actor_optimizer.zero_grad(set_to_none=False)
+            self._actor_flat.zero_grad()
             loss_actor.sum().backward()
             self.actor_optimizer.step()
 
@@ -209,9 +207,9 @@ class SACLearner:
             diagnostics["alpha_loss"] = temperature_loss(
                 self.log_alpha.detach(), log_prob, self.target_entropy
             )  # (K,) before the step
-            self.log_alpha.grad = temperature_gradient(log_prob, self.target_entropy)
+            self.log_alpha.grad.copy_(temperature_gradient(log_prob, self.target_entropy))
             self.alpha_optimizer.step()
-        polyak_update_(self._target_parameters, self._critic_parameters, config.tau)
+        flat_polyak_(self._target_flat, self._critic_flat, config.tau)
         self.gradient_updates += 1
 
         diagnostics.update(

@@ -62,8 +62,8 @@ Why the code is shaped so:
   step moves both: log_alpha's gradient is closed-form in the actor pass's
   log pi, and the actor loss uses alpha from the step's start.
 - A step's two noise draws per member go into one preallocated tensor and the
-  members' mini-batches into preallocated arrays; gradients are zeroed by one
-  ``torch._foreach_zero_`` over lists kept from the start.
+  members' mini-batches into preallocated arrays; each parameter group is one
+  flat buffer (:mod:`algos.common.flat`): one zeroing, one fused Adam call.
 - Member k's parameters enter only its own term, so a member's run does not
   depend on which or how many other seeds share its batch (tested bit for
   bit). A finished member's slot goes on computing on an all-zero mini-batch;
@@ -92,9 +92,8 @@ from algos.common.ensemble import (
     BatchedQEnsemble,
     BatchedSquashedGaussianActor,
     build_members,
-    member_adam,
-    polyak_update_,
 )
+from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.lagrange import LagrangeMultiplier
 from algos.common.networks import (
     ActionScale,
@@ -294,13 +293,6 @@ class CriticLosses:
     q: torch.Tensor  # (K, H, B) every head at (s, a), detached
 
 
-def _zero_gradients(parameters: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-    """Give every parameter a zero ``.grad`` (backward accumulates into it); the list of them."""
-    for parameter in parameters:
-        parameter.grad = torch.zeros_like(parameter)
-    return [parameter.grad for parameter in parameters]
-
-
 class SACLagrangianLearner:
     """K SAC-Lagrangian learners (SPEC 4.3, either form) as one ensemble: networks,
     optimisers and the gradient step; the multipliers are the caller's (lam per step).
@@ -356,22 +348,24 @@ class SACLagrangianLearner:
         )
         self.critic_target = target_copy(self.critic)
         self._critic_parameters = list(self.critic.parameters())
-        self._target_parameters = list(self.critic_target.parameters())
-        self.critic_optimizer = member_adam(self._critic_parameters, lr=config.critic_lr)
         # alpha_k = exp(log_alpha[k]), (K,); its Adam is a second group of the actor's
         # (its own lr and moments), so one optimiser step moves both.
         initial = float(np.log(config.initial_alpha)) if config.initial_alpha > 0 else -float("inf")
         self.log_alpha = torch.full(
             (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
         )
-        actor_groups = [{"params": list(self.actor.parameters()), "lr": config.actor_lr}]
-        if config.autotune_alpha:
-            actor_groups.append({"params": [self.log_alpha], "lr": config.alpha_lr})
-        self.actor_optimizer = member_adam(actor_groups)
-        # Gradients live in place from the start and are zeroed by one foreach call
-        # (Optimizer.zero_grad regroups the tensors by device and dtype every call).
-        self._critic_gradients = _zero_gradients(self._critic_parameters)
-        self._actor_gradients = _zero_gradients(actor_groups[0]["params"])
+        # Each group one flat buffer (algos.common.flat): one fused Adam call per group,
+        # one zeroing and one target lerp per step; Adam is elementwise, so over the
+        # stacked members it is K independent Adams.
+        self._critic_flat = FlatParameters(self._critic_parameters)
+        self._target_flat = FlatParameters(self.critic_target.parameters(), gradients=False)
+        self.critic_optimizer = flat_adam((self._critic_flat, config.critic_lr))
+        self._actor_flat = FlatParameters(self.actor.parameters())
+        self._alpha_flat = FlatParameters([self.log_alpha]) if config.autotune_alpha else None
+        actor_groups = [(self._actor_flat, config.actor_lr)]
+        if self._alpha_flat is not None:
+            actor_groups.append((self._alpha_flat, config.alpha_lr))
+        self.actor_optimizer = flat_adam(*actor_groups)
         self.target_entropy = (
             -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
         )
@@ -505,7 +499,7 @@ class SACLagrangianLearner:
         # (4.3a-c) or (4.3f): the critics, L_r + L_c in one backward (disjoint heads)
         losses = self.critic_losses(batch, noise[0], alpha, lam)
         total = losses.reward if losses.cost is None else losses.reward + losses.cost
-        torch._foreach_zero_(self._critic_gradients)
+        self._critic_flat.zero_grad()
         total.sum().backward()
         self.critic_optimizer.step()
 
@@ -513,7 +507,7 @@ class SACLagrangianLearner:
         # here); (4.3e) alpha by its closed-form gradient, in the same optimiser step
         with frozen_parameters(self._critic_parameters):
             loss_actor, log_prob = self.actor_losses(batch.obs, noise[1], alpha, lam)
-            torch._foreach_zero_(self._actor_gradients)
+            self._actor_flat.zero_grad()
             loss_actor.sum().backward()
         log_prob = log_prob.detach()  # (K, B)
         diagnostics: dict[str, torch.Tensor] = {}
@@ -521,9 +515,9 @@ class SACLagrangianLearner:
             diagnostics["alpha_loss"] = temperature_loss(
                 self.log_alpha.detach(), log_prob, self.target_entropy
             )  # (K,) before the step
-            self.log_alpha.grad = temperature_gradient(log_prob, self.target_entropy)
+            self.log_alpha.grad.copy_(temperature_gradient(log_prob, self.target_entropy))
         self.actor_optimizer.step()
-        polyak_update_(self._target_parameters, self._critic_parameters, self.config.tau)
+        flat_polyak_(self._target_flat, self._critic_flat, self.config.tau)
         self.gradient_updates += 1
 
         head_means = losses.q.mean(dim=-1)  # (K, H)

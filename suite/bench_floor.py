@@ -3,19 +3,21 @@
 The floor of one update is the time its matrix products would take if the CPU
 ran them at the rate it sustains on a large matrix product: count the
 floating-point operations of every matrix product one learned ``update()``
-performs, forward and backward (:class:`MatmulCounter`, a dispatch mode that
-sees every ``mm``, ``addmm``, ``bmm`` and ``baddbmm``; 2 per multiply-add;
-torch's own ``FlopCounterMode`` trips over modules whose parameters are
-frozen mid-step), and divide by
-that rate. Elementwise work (activations, Adam, the losses), sampling and
-Python are not in the count, so the measured time over the floor says how
-much of an update is *not* arithmetic: the room that batching and fusing can
-still win.
+performs, forward and backward (2 per multiply-add), and divide by that
+rate. Two kinds of product are counted apart, since they run at different
+rates: torch's own (``mm``, ``addmm``, ``bmm``, ``baddbmm``, seen by
+:class:`MatmulCounter`, a dispatch mode; torch's ``FlopCounterMode`` trips
+over modules whose parameters are frozen mid-step), which run in MKL's
+pinned branch, and those the off-policy learners run through NumPy's
+OpenBLAS (:mod:`algos.common.products`, counted by its ``COUNTER``).
+Elementwise work (activations, Adam, the losses), sampling and Python are
+not in the count, so the measured time over the floor says how much of an
+update is *not* arithmetic: the room that batching and fusing can still win.
 
-Two rates are measured, one thread, median of repeats:
+Two rates are measured for each kind, one thread, median of repeats:
 
 - **peak**: a 1024 x 1024 by 1024 x 1024 float32 product, about what this CPU's
-  BLAS sustains at best;
+  BLAS sustains at best under the pinned numerics;
 - **at the update's shapes**: a (256 x 64) by (64 x 64) product, the critics'
   hidden layer at batch 256 (small products run well below peak).
 
@@ -41,18 +43,28 @@ UPDATE_SHAPE = (256, 64, 64)  # (rows, inner, columns)
 
 
 def matmul_flops_per_second(rows: int, inner: int, columns: int, *, seconds: float = 0.2,
-                            repeats: int = 5) -> float:
-    """Median float32 FLOP/s of (rows x inner) @ (inner x columns) on this thread."""
+                            repeats: int = 5, backend: str = "torch") -> float:
+    """Median float32 FLOP/s of (rows x inner) @ (inner x columns) on this thread, by
+    ``torch.mm`` (``backend="torch"``) or ``numpy.matmul`` (``"numpy"``)."""
+    import numpy as np
     import torch
 
     a, b = torch.randn(rows, inner), torch.randn(inner, columns)
     out = torch.empty(rows, columns)
+    if backend == "numpy":
+        arrays = a.numpy(), b.numpy(), out.numpy()
+
+        def product() -> None:
+            np.matmul(arrays[0], arrays[1], out=arrays[2])
+    else:
+        def product() -> None:
+            torch.mm(a, b, out=out)
     flops = 2.0 * rows * inner * columns
     count = 1
     while True:  # size a repeat to last ``seconds``
         start = time.perf_counter()
         for _ in range(count):
-            torch.mm(a, b, out=out)
+            product()
         elapsed = time.perf_counter() - start
         if elapsed >= seconds or count >= 1 << 24:
             break
@@ -61,7 +73,7 @@ def matmul_flops_per_second(rows: int, inner: int, columns: int, *, seconds: flo
     for _ in range(repeats):
         start = time.perf_counter()
         for _ in range(count):
-            torch.mm(a, b, out=out)
+            product()
         rates.append(flops * count / (time.perf_counter() - start))
     return statistics.median(rates)
 
@@ -73,12 +85,25 @@ def matmul_counter():
 
     aten = torch.ops.aten
 
+    from algos.common.products import COUNTER
+
     class MatmulCounter(TorchDispatchMode):
-        """FLOPs of the matrix products run while it is active, forward and backward."""
+        """FLOPs of the matrix products run while it is active, forward and backward:
+        ``flops`` torch's, ``numpy_flops`` those of :mod:`algos.common.products`."""
 
         def __init__(self) -> None:
             super().__init__()
             self.flops = 0
+            self.numpy_flops = 0
+
+        def __enter__(self):
+            COUNTER.enabled, COUNTER.multiply_adds = True, 0
+            return super().__enter__()
+
+        def __exit__(self, *exc_info):
+            COUNTER.enabled = False
+            self.numpy_flops = 2 * COUNTER.multiply_adds
+            return super().__exit__(*exc_info)
 
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             packet = getattr(func, "overloadpacket", None)
@@ -99,6 +124,7 @@ class CountedUpdates:
     def __init__(self, timed: Any) -> None:
         self.timed = timed
         self.flops: int | None = None
+        self.numpy_flops = 0
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.timed, name)
@@ -115,7 +141,7 @@ class CountedUpdates:
         with matmul_counter() as counter:
             diagnostics = self.timed.update()
         if diagnostics:
-            self.flops = int(counter.flops)
+            self.flops, self.numpy_flops = int(counter.flops), int(counter.numpy_flops)
         return diagnostics
 
 
@@ -137,24 +163,35 @@ def measure_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) ->
             train(env, counted, episodes=1, seed=2000, max_episode_steps=episode_steps)
     finally:
         env.close()
-    flops = float(counted.flops)
-    peak, shaped = rates["peak"], rates["shaped"]
+    flops = (float(counted.flops), float(counted.numpy_flops))
     note = (
-        f"{flops / 2e6:,.1f} M multiply-adds per update (matrix products, forward and "
-        f"backward); peak {peak / 1e9:.1f} GFLOP/s ({PEAK_SIZE}^3), "
-        f"{shaped / 1e9:.1f} GFLOP/s at {UPDATE_SHAPE[0]}x{UPDATE_SHAPE[1]}x{UPDATE_SHAPE[2]}"
+        f"{sum(flops) / 2e6:,.1f} M multiply-adds per update (matrix products, forward and "
+        f"backward; {flops[1] / sum(flops):.0%} through NumPy); {rates_text(rates)}"
     )
     variant = "default"
 
     def row(metric: str, unit: str, value: float) -> Row:
         return Row("floor", algorithm_id, variant, metric, unit, (value,), note, relative=False)
 
+    at_peak = floor_seconds(flops, rates, "peak")
     return [
         row("update_ms", "ms", seconds * 1e3),
-        row("floor_ms_at_peak", "ms", flops / peak * 1e3),
-        row("floor_ms_at_update_shapes", "ms", flops / shaped * 1e3),
-        row("update_over_floor_at_peak", "x", seconds / (flops / peak)),
+        row("floor_ms_at_peak", "ms", at_peak * 1e3),
+        row("floor_ms_at_update_shapes", "ms", floor_seconds(flops, rates, "shaped") * 1e3),
+        row("update_over_floor_at_peak", "x", seconds / at_peak),
     ]
+
+
+def floor_seconds(flops: tuple[float, float], rates: dict[str, float], which: str) -> float:
+    """Seconds of (torch FLOPs, NumPy FLOPs) at the ``which`` ("peak" or "shaped") rates."""
+    return flops[0] / rates[which] + flops[1] / rates[f"numpy_{which}"]
+
+
+def rates_text(rates: dict[str, float]) -> str:
+    shape = f"{UPDATE_SHAPE[0]}x{UPDATE_SHAPE[1]}x{UPDATE_SHAPE[2]}"
+    return (f"torch (MKL) peak {rates['peak'] / 1e9:.1f} GFLOP/s ({PEAK_SIZE}^3), "
+            f"{rates['shaped'] / 1e9:.1f} at {shape}; NumPy (OpenBLAS) "
+            f"{rates['numpy_peak'] / 1e9:.1f}, {rates['numpy_shaped'] / 1e9:.1f}")
 
 
 def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) -> list[Row]:
@@ -180,7 +217,7 @@ def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, fl
     active = list(range(members))
     obs = np.stack([env.reset(seed=seed)[0] for seed, env in enumerate(envs)]).astype(np.float32)
     seconds: list[float] = []
-    flops: int | None = None
+    flops: tuple[float, float] | None = None
     wanted = max(1, budget.update_repeats * 10)
     episode_steps = [0] * members
     try:
@@ -199,8 +236,9 @@ def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, fl
                 obs[k] = next_obs
             if len(seconds) == wanted:  # then count one more
                 with matmul_counter() as counter:
-                    if batched.update(active)[0]:
-                        flops = int(counter.flops)
+                    learned = batched.update(active)[0]
+                if learned:
+                    flops = (float(counter.flops), float(counter.numpy_flops))
                 continue
             start = time.thread_time()
             learned = batched.update(active)[0]
@@ -210,18 +248,18 @@ def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, fl
         for env in envs:
             env.close()
     update = statistics.median(seconds)
-    peak = rates["peak"]
-    note = (f"{members} seeds as one batch: {flops / 2e6:,.1f} M multiply-adds per update of all "
-            f"members; update in thread CPU time, median of {wanted}")
+    note = (f"{members} seeds as one batch: {sum(flops) / 2e6:,.1f} M multiply-adds per update "
+            f"of all members; update in thread CPU time, median of {wanted}")
     variant = f"K={members}"
 
     def row(metric: str, unit: str, value: float) -> Row:
         return Row("floor", algorithm_id, variant, metric, unit, (value,), note, relative=False)
 
+    at_peak = floor_seconds(flops, rates, "peak")
     return [
         row("update_ms", "ms", update * 1e3),
-        row("floor_ms_at_peak", "ms", flops / peak * 1e3),
-        row("update_over_floor_at_peak", "x", update / (flops / peak)),
+        row("floor_ms_at_peak", "ms", at_peak * 1e3),
+        row("update_over_floor_at_peak", "x", update / at_peak),
     ]
 
 
@@ -233,8 +271,11 @@ class MatmulRates:
 
     def get(self) -> dict[str, float]:
         if self._rates is None:
+            peak, shaped = (PEAK_SIZE, PEAK_SIZE, PEAK_SIZE), UPDATE_SHAPE
             self._rates = {
-                "peak": matmul_flops_per_second(PEAK_SIZE, PEAK_SIZE, PEAK_SIZE),
-                "shaped": matmul_flops_per_second(*UPDATE_SHAPE),
+                "peak": matmul_flops_per_second(*peak),
+                "shaped": matmul_flops_per_second(*shaped),
+                "numpy_peak": matmul_flops_per_second(*peak, backend="numpy"),
+                "numpy_shaped": matmul_flops_per_second(*shaped, backend="numpy"),
             }
         return self._rates

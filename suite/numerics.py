@@ -15,8 +15,10 @@ The pins, and why:
 - ``ATEN_CPU_CAPABILITY=avx2``: ATen's AVX2 kernels (the same code on any AVX2
   CPU; ``default`` costs about 2x in a learner's update).
 - ``MKL_CBWR=COMPATIBLE``: MKL's conditional-numerical-reproducibility branch
-  that Intel documents as identical on all Intel and compatible (AMD) CPUs;
-  the AVX2 branch is faster but documented only per vendor.
+  that Intel documents as identical on all Intel and compatible (AMD) CPUs
+  (its other branches are Intel-only; on AMD they fall back to AUTO). It is
+  SSE2 code, so the off-policy learners' products go through NumPy's OpenBLAS
+  instead (:mod:`algos.common.products`).
 - ``NPY_DISABLE_CPU_FEATURES``: NumPy's AVX-512 targets off, so it runs its
   AVX2 kernels on every CPU that has AVX2.
 - ``OPENBLAS_CORETYPE=Haswell``: OpenBLAS's AVX2 kernels whatever the CPU model.

@@ -2,7 +2,8 @@
 
 Every off-policy learner's networks carry a leading *member* axis: member k's
 weights are slice k of stacked tensors, and one batched matrix product
-(``torch.baddbmm``) does the work of K small ones; one seed is K = 1.
+(:func:`algos.common.products.batched_affine`, ``baddbmm`` through NumPy's
+OpenBLAS) does the work of K small ones; one seed is K = 1.
 Shapes: K = members (seeds), B = batch, H = Q heads per member.
 
     BatchedLinear                  weight (M, in, out), bias (M, 1, out); x (M, B, in) -> (M, B, out)
@@ -19,14 +20,12 @@ reduction acts within a member, and the losses are sums over members of
 per-member means, so member k gets no gradient from any other member, and its
 run is the same bit for bit whichever seeds share its batch.
 
-**Optimisers.** One Adam over the stacked tensors is K independent Adams (its
-moments and update are elementwise; the step count is shared, which is exact
-because all members step together); :func:`member_adam` is torch's
-single-tensor Adam, whose rounding does not depend on the tensor's size (the
-fused kernel rounds its vector tail differently, which made a member depend
-on K). What would couple members, and must not be used on stacked tensors:
-global gradient-norm clipping, loss-driven schedulers, skipping a step for a
-whole tensor.
+**Optimisers.** The learners keep each group of stacked tensors in one flat
+buffer stepped by torch's fused Adam (:mod:`algos.common.flat`): K independent
+Adams (elementwise; the step count is shared, which is exact because all
+members step together). What would couple members, and must not be used on
+stacked tensors: global gradient-norm clipping, loss-driven schedulers,
+skipping a step for a whole tensor.
 
 **Initialisation.** ``nn.Linear`` draws from torch's global generator, so
 :func:`build_members` runs a builder of plain (unbatched) modules under each
@@ -34,9 +33,8 @@ member's network seed (:func:`torch_seeded`) and the ``from_*`` constructors
 stack the results; ``member_*`` methods give member k back as a plain module
 (for checkpoints, evaluation and tests).
 
-**Target updates.** :func:`polyak_update_` is one ``torch._foreach_mul_`` and one
-``torch._foreach_add_`` over all stacked tensors: the arithmetic of
-:func:`algos.common.networks.soft_update`, in two calls.
+**Target updates.** :func:`algos.common.flat.flat_polyak_`, one ``lerp_`` per
+flat group.
 
 A training process should call :func:`suite.memory.keep_freed_memory` once: a
 batched step's activations are large enough that glibc would map them afresh
@@ -47,7 +45,7 @@ from __future__ import annotations
 
 import functools
 import itertools
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from typing import TypeVar
 
 import torch
@@ -64,6 +62,7 @@ from algos.common.networks import (
     mlp,
     squashed_gaussian_log_prob,
 )
+from algos.common.products import batched_affine
 from algos.common.seeding import torch_seeded
 from suite.errors import SuiteError
 
@@ -71,7 +70,7 @@ T = TypeVar("T")
 
 # The functional form of each named activation (the same maths as the module
 # in networks.ACTIVATIONS, without a module call per layer). ReLU and tanh run
-# in place on the fresh output of a product: ``baddbmm`` does not keep its
+# in place on the fresh output of a product: ``batched_affine`` does not keep its
 # output for the backward pass and their own backward needs only the result,
 # so this is safe under autograd, and it saves an allocation and a pass over
 # (M, B, width) per layer (measured: about 0.7 ms of a 9 ms K = 5 SAC step).
@@ -166,7 +165,7 @@ class BatchedLinear(nn.Module):
     """M independent affine maps: y[m] = x[m] @ weight[m] + bias[m].
 
     ``weight`` is (M, in, out), the transpose of ``nn.Linear``'s (out, in)
-    per member; ``bias`` is (M, 1, out) so that ``baddbmm`` broadcasts it over
+    per member; ``bias`` is (M, 1, out) so that :func:`batched_affine` broadcasts it over
     the batch. Default initialisation is ``nn.Linear``'s distribution
     (uniform in +-1/sqrt(in) for both), drawn from the global generator; use
     :meth:`from_linears` for weights equal to given unbatched layers.
@@ -193,7 +192,7 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(M, B, in) -> (M, B, out)."""
-        return torch.baddbmm(self.bias, x, self.weight)
+        return batched_affine(x, self.weight, self.bias)
 
     @classmethod
     @_leaves_global_rng
@@ -229,7 +228,7 @@ class BatchedLinear(nn.Module):
 class BatchedMLP(nn.Module):
     """M independent MLPs ``in_dim -> hidden... -> out_dim``, the batched ``networks.mlp``.
 
-    The forward pass is a plain loop of ``baddbmm`` and a functional
+    The forward pass is a plain loop of :func:`batched_affine` and a functional
     activation (no module call per layer). Input (M, B, in_dim), output
     (M, B, out_dim).
     """
@@ -261,7 +260,7 @@ class BatchedMLP(nn.Module):
         """(M, B, in_dim) -> (M, B, out_dim)."""
         last = len(self.layers) - 1
         for index, layer in enumerate(self.layers):
-            x = torch.baddbmm(layer.bias, x, layer.weight)  # (M, B, sizes[index + 1])
+            x = batched_affine(x, layer.weight, layer.bias)  # (M, B, sizes[index + 1])
             if index < last:
                 x = self._hidden_function(x)
         if self._output_function is not None:
@@ -379,7 +378,7 @@ class BatchedSquashedGaussianActor(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The pre-tanh mean and the clamped log-std, both (K, B, act_dim)."""
         features = obs if self.trunk is None else self.trunk(obs)  # (K, B, hidden[-1])
-        heads = torch.baddbmm(self.head.bias, features, self.head.weight)  # (K, B, 2 act_dim)
+        heads = batched_affine(features, self.head.weight, self.head.bias)  # (K, B, 2 act_dim)
         mean, log_std = heads.split(self.act_dim, dim=-1)  # (K, B, act_dim) each
         return mean, log_std.clamp(self.log_std_min, self.log_std_max)
 
@@ -595,46 +594,3 @@ class BatchedQEnsemble(nn.Module):
         twin.q1.load_state_dict(self.member_head(member, first_head).state_dict())
         twin.q2.load_state_dict(self.member_head(member, first_head + 1).state_dict())
         return twin
-
-
-# ---------------------------------------------------------------------------
-# Target networks
-# ---------------------------------------------------------------------------
-
-
-@torch.no_grad()
-def polyak_update_(
-    targets: Iterable[torch.Tensor], sources: Iterable[torch.Tensor], tau: float
-) -> None:
-    """target <- (1 - tau) * target + tau * source for every pair, in two fused calls.
-
-    The arithmetic of ``networks.soft_update`` (mul_ then add_ with alpha=tau),
-    so each member's result is bit-equal to the unbatched update.
-    """
-    targets, sources = list(targets), list(sources)
-    if len(targets) != len(sources):
-        raise SuiteError(f"polyak_update_ got {len(targets)} targets and {len(sources)} sources")
-    torch._foreach_mul_(targets, 1.0 - tau)
-    torch._foreach_add_(targets, sources, alpha=tau)
-
-
-def soft_update_ensemble(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """:func:`polyak_update_` over the parameters of two modules of one layout."""
-    polyak_update_(target.parameters(), source.parameters(), tau)
-
-
-# ---------------------------------------------------------------------------
-# The allocator
-# ---------------------------------------------------------------------------
-
-def member_adam(params, **settings) -> torch.optim.Adam:
-    """Adam over stacked member tensors: K independent Adams (it is elementwise), in the
-    unbatched runs' own implementation (torch's single-tensor Adam, the CPU default).
-
-    Not ``fused=True``, although it is faster (about 0.2-0.9 ms a step): the fused
-    CPU kernel rounds its vectorised body and its scalar tail loop differently, and
-    which of a member's entries fall in the tail depends on K, so a member's run
-    would depend on how many seeds share its batch (found in CVPO by the K = 2 vs
-    K = 4 test: 12 of 40 000 element updates differed).
-    """
-    return torch.optim.Adam(params, foreach=False, **settings)

@@ -13,16 +13,12 @@ from algos.common.ensemble import (
     BatchedSquashedGaussianActor,
     build_members,
     member_noise,
-    polyak_update_,
-    soft_update_ensemble,
 )
 from algos.common.networks import (
     SquashedGaussianActor,
     TwinQ,
     frozen_parameters,
     mlp,
-    soft_update,
-    target_copy,
 )
 from algos.common.seeding import torch_generator, torch_seeded
 from suite.errors import SuiteError
@@ -342,40 +338,6 @@ def test_adam_over_the_stacked_tensors_equals_independent_adams(options):
         exported = critic.member_twin_q(k)
         for a, b in zip(exported.parameters(), twin.parameters(), strict=True):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-
-
-# -- targets -----------------------------------------------------------------------
-
-
-def test_polyak_update_equals_per_member_soft_update_bit_for_bit():
-    members = _sac_members()
-    _, critic = _ensembles(members)
-    target = target_copy(critic)
-    assert not any(parameter.requires_grad for parameter in target.parameters())
-    unbatched_targets = [target_copy(twin) for _, twin in members]
-    with torch.no_grad():
-        for parameter in critic.parameters():
-            parameter.add_(torch.randn(parameter.shape, generator=torch_generator(9)))
-        # the unbatched sources get the same perturbation as their slices
-        for k, (_, twin) in enumerate(members):
-            twin.load_state_dict(critic.member_twin_q(k).state_dict())
-    for _ in range(3):
-        soft_update_ensemble(target, critic, 0.005)
-        for (_, twin), unbatched_target in zip(members, unbatched_targets, strict=True):
-            soft_update(unbatched_target, twin, 0.005)
-    for k, unbatched_target in enumerate(unbatched_targets):
-        exported = target.member_twin_q(k)
-        for a, b in zip(exported.parameters(), unbatched_target.parameters(), strict=True):
-            assert torch.equal(a, b)
-
-
-def test_polyak_update_refuses_unequal_lists_and_tau_one_copies():
-    source = [torch.ones(2, 3)]
-    target = [torch.zeros(2, 3)]
-    polyak_update_(target, source, 1.0)
-    assert torch.equal(target[0], source[0])
-    with pytest.raises(SuiteError):
-        polyak_update_(target, [], 0.5)
 
 
 def test_frozen_parameters_works_on_an_ensemble():

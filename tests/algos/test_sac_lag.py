@@ -632,8 +632,13 @@ def test_no_gradient_crosses_members(critic):
         tensors = [
             *learner.actor.parameters(), *learner.critic.parameters(),
             *learner.critic_target.parameters(), learner.log_alpha.detach(),
-            *(state for optimizer in (learner.critic_optimizer, learner.actor_optimizer)
-              for group in optimizer.state.values() for state in group.values()),
+            *(moment
+              for optimizer, flats in (
+                  (learner.critic_optimizer, [learner._critic_flat]),
+                  (learner.actor_optimizer, [learner._actor_flat, learner._alpha_flat]))
+              for flat in flats
+              for name, state in optimizer.state[flat.parameter].items() if name != "step"
+              for moment in flat.unflatten(state)),
             *diagnostics.values(),
         ]  # fmt: skip
         # member k's slice of each tensor (critic tensors hold member k's heads at rows
