@@ -104,6 +104,7 @@ from algos.common.conjugate_gradient import (
     flat_parameters,
     set_flat_parameters,
 )
+from algos.common.flat import FlatParameters, flat_adam, flat_step
 from algos.common.networks import ActionScale
 from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork, policy_kl
 from algos.common.rollout_buffer import (
@@ -398,12 +399,12 @@ class CPO:
             )
             self.value_reward = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
             self.value_cost = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
-        self.value_reward_optimizer = torch.optim.Adam(
-            self.value_reward.parameters(), lr=config.value_lr
-        )
-        self.value_cost_optimizer = torch.optim.Adam(
-            self.value_cost.parameters(), lr=config.value_lr
-        )
+        # Each value network one flat buffer (algos.common.flat): one fused Adam call per
+        # step (the policy moves by the CPO step, on its own parameter vector).
+        self._value_reward_flat = FlatParameters(self.value_reward.parameters())
+        self._value_cost_flat = FlatParameters(self.value_cost.parameters())
+        self.value_reward_optimizer = flat_adam((self._value_reward_flat, config.value_lr))
+        self.value_cost_optimizer = flat_adam((self._value_cost_flat, config.value_lr))
         self.collector = RolloutCollector(
             policy=self.policy,
             value_reward=self.value_reward,
@@ -520,25 +521,14 @@ class CPO:
             for indices in minibatch_indices(len(data), config.batch_size, self._minibatch_rng):
                 index = torch.from_numpy(indices)
                 obs = data.obs[index]
-                for name, network, optimizer, target in (
-                    (
-                        "value_loss",
-                        self.value_reward,
-                        self.value_reward_optimizer,
-                        data.return_reward,
-                    ),
-                    (
-                        "cost_value_loss",
-                        self.value_cost,
-                        self.value_cost_optimizer,
-                        data.return_cost,
-                    ),
+                for name, network, flat, optimizer, target in (
+                    ("value_loss", self.value_reward, self._value_reward_flat,
+                     self.value_reward_optimizer, data.return_reward),
+                    ("cost_value_loss", self.value_cost, self._value_cost_flat,
+                     self.value_cost_optimizer, data.return_cost),
                 ):
                     loss = F.mse_loss(network(obs), target[index])
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(network.parameters(), config.max_grad_norm)
-                    optimizer.step()
+                    flat_step(flat, optimizer, loss, max_grad_norm=config.max_grad_norm)
                     totals[name] += float(loss.item())
                 steps += 1
         return {key: value / steps for key, value in totals.items()}

@@ -147,6 +147,7 @@ from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.networks import (
     ActionScale,
     Activation,
+    Linear,
     TwinQ,
     gradient_steps_due,
     mlp,
@@ -734,8 +735,8 @@ class CholeskyGaussianActor(nn.Module):
             features = obs_dim
         self.act_dim = int(act_dim)
         self.min_std = float(min_std)
-        self.mean_head = nn.Linear(features, self.act_dim)
-        self.cholesky_head = nn.Linear(features, self.act_dim * (self.act_dim + 1) // 2)
+        self.mean_head = Linear(features, self.act_dim)
+        self.cholesky_head = Linear(features, self.act_dim * (self.act_dim + 1) // 2)
         rows, columns = torch.tril_indices(self.act_dim, self.act_dim)
         self.register_buffer("_rows", rows, persistent=False)
         self.register_buffer("_columns", columns, persistent=False)

@@ -64,6 +64,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from algos.common.flat import FlatParameters, flat_adam, flat_step
 from algos.common.lagrange import LagrangeMultiplier
 from algos.common.networks import ActionScale
 from algos.common.pid_lagrange import PIDLagrangeMultiplier
@@ -258,13 +259,14 @@ class PPOLagrangian:
             )
             self.value_reward = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
             self.value_cost = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
-        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.actor_lr)
-        self.value_reward_optimizer = torch.optim.Adam(
-            self.value_reward.parameters(), lr=config.value_lr
-        )
-        self.value_cost_optimizer = torch.optim.Adam(
-            self.value_cost.parameters(), lr=config.value_lr
-        )
+        # Each network one flat buffer (algos.common.flat): one fused Adam call, one
+        # zeroing and one gradient norm per step.
+        self._policy_flat = FlatParameters(self.policy.parameters())
+        self._value_reward_flat = FlatParameters(self.value_reward.parameters())
+        self._value_cost_flat = FlatParameters(self.value_cost.parameters())
+        self.policy_optimizer = flat_adam((self._policy_flat, config.actor_lr))
+        self.value_reward_optimizer = flat_adam((self._value_reward_flat, config.value_lr))
+        self.value_cost_optimizer = flat_adam((self._value_cost_flat, config.value_lr))
         self.multiplier = make_multiplier(config, task.episode_cost_limit)
         self.collector = RolloutCollector(
             policy=self.policy,
@@ -343,15 +345,15 @@ class PPOLagrangian:
                 loss_policy = clipped_surrogate_loss(
                     log_prob, old_log_prob, advantage[index], clip_ratio=config.clip_ratio
                 )
-                self._step(
-                    self.policy_optimizer,
-                    self.policy,
-                    loss_policy - config.entropy_coefficient * entropy,
-                )
+                clip = config.max_grad_norm
+                flat_step(self._policy_flat, self.policy_optimizer,
+                          loss_policy - config.entropy_coefficient * entropy, max_grad_norm=clip)
                 loss_value = value_loss(self.value_reward(obs), data.return_reward[index])
-                self._step(self.value_reward_optimizer, self.value_reward, loss_value)
+                flat_step(self._value_reward_flat, self.value_reward_optimizer, loss_value,
+                          max_grad_norm=clip)
                 loss_cost_value = value_loss(self.value_cost(obs), data.return_cost[index])
-                self._step(self.value_cost_optimizer, self.value_cost, loss_cost_value)
+                flat_step(self._value_cost_flat, self.value_cost_optimizer, loss_cost_value,
+                          max_grad_norm=clip)
 
                 with torch.no_grad():
                     kl = float(approximate_kl(log_prob, old_log_prob).item())
@@ -372,14 +374,6 @@ class PPOLagrangian:
         diagnostics = {key: value / steps for key, value in totals.items()}
         diagnostics["epochs"] = float(epochs_done)
         return diagnostics
-
-    def _step(
-        self, optimizer: torch.optim.Optimizer, network: torch.nn.Module, loss: torch.Tensor
-    ) -> None:
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(network.parameters(), self.config.max_grad_norm)
-        optimizer.step()
 
     # -- checkpoints -------------------------------------------------------------
 

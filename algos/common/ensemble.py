@@ -57,6 +57,7 @@ from algos.common.networks import (
     LOG_STD_MAX,
     LOG_STD_MIN,
     Activation,
+    Linear,
     SquashedGaussianActor,
     TwinQ,
     mlp,
@@ -215,7 +216,7 @@ class BatchedLinear(nn.Module):
     @_leaves_global_rng
     def member_linear(self, member: int) -> nn.Linear:
         """Member ``member`` as a fresh ``nn.Linear`` (weights copied)."""
-        linear = nn.Linear(self.in_features, self.out_features)
+        linear = Linear(self.in_features, self.out_features)
         with torch.no_grad():
             linear.weight.copy_(self.weight[member].t())
             linear.bias.copy_(self.bias[member, 0])

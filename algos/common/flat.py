@@ -130,3 +130,19 @@ def flat_adam(*groups: tuple[FlatParameters, float], **settings) -> torch.optim.
 def flat_polyak_(target: FlatParameters, source: FlatParameters, tau: float) -> None:
     """target <- target + tau * (source - target): the polyak average, one kernel."""
     target.data.lerp_(source.data, tau)
+
+
+def flat_step(
+    group: FlatParameters, optimizer: torch.optim.Optimizer, loss: torch.Tensor,
+    *, max_grad_norm: float | None = None,
+) -> None:
+    """Zero the group's gradient, backpropagate ``loss``, clip the gradient's global norm
+    to ``max_grad_norm`` (as ``clip_grad_norm_``: scaled by max / (norm + 1e-6) where
+    that is below 1; the norm of the flat buffer, its zero padding adding nothing) and
+    step ``optimizer``, for one unbatched network."""
+    group.zero_grad()
+    loss.backward()
+    if max_grad_norm is not None:
+        norm = torch.linalg.vector_norm(group.grad)
+        group.grad.mul_(torch.clamp(max_grad_norm / (norm + 1e-6), max=1.0))
+    optimizer.step()

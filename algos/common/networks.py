@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from algos.common.products import linear
 from suite.errors import SuiteError
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -63,6 +64,16 @@ def _activation_factory(activation: Activation) -> Callable[[], nn.Module]:
     return activation
 
 
+class Linear(nn.Linear):
+    """``nn.Linear`` (same parameters, initialisation and state dict) with its products
+    through NumPy's OpenBLAS (:mod:`algos.common.products`): under the pinned numerics,
+    AVX2 code that gives the same numbers on every AVX2 CPU, where torch's MKL branch
+    is SSE2."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return linear(x, self.weight, self.bias)
+
+
 def mlp(
     in_dim: int,
     hidden: Sequence[int],
@@ -79,7 +90,7 @@ def mlp(
     sizes = [int(in_dim), *(int(width) for width in hidden), int(out_dim)]
     layers: list[nn.Module] = []
     for index, (fan_in, fan_out) in enumerate(itertools.pairwise(sizes)):
-        layers.append(nn.Linear(fan_in, fan_out))
+        layers.append(Linear(fan_in, fan_out))
         if index < len(sizes) - 2:
             layers.append(make_activation())
     if output_activation is not None:
@@ -133,8 +144,8 @@ class SquashedGaussianActor(nn.Module):
         else:
             self.trunk = nn.Identity()
             features = obs_dim
-        self.mean_head = nn.Linear(features, act_dim)
-        self.log_std_head = nn.Linear(features, act_dim)
+        self.mean_head = Linear(features, act_dim)
+        self.log_std_head = Linear(features, act_dim)
         self.act_dim = int(act_dim)
         self.log_std_min = float(log_std_min)
         self.log_std_max = float(log_std_max)

@@ -10,11 +10,13 @@ CPU, with blocking constants fixed per kernel rather than measured from the
 cache, and reaches 75-90 GFLOP/s at these shapes (measured here: a
 (256 x 128) by (128 x 128) product, 92 against 240 us).
 
-:func:`batched_affine` is ``torch.baddbmm(bias, x, weight)`` with its forward
-and backward products done by ``numpy.matmul`` on the tensors' memory (no
-copies), and :func:`affine` the 2-D form. ``numpy.matmul`` runs one BLAS call
-per member of the stack, so a member's product is the same for any number
-of members. The bias gradient is torch's sum over the batch.
+:func:`product` is ``left @ right`` with its forward and backward products
+done by ``numpy.matmul`` on the tensors' memory (no copies); its backward is
+made of the same products, so it differentiates twice (CPO's Fisher-vector
+products). :func:`batched_affine` is ``torch.baddbmm(bias, x, weight)`` and
+:func:`linear` is ``F.linear`` on it. ``numpy.matmul`` runs one BLAS call per
+member of a stack, so a member's product is the same for any number of
+members.
 
 :data:`COUNTER` counts their multiply-adds when enabled (``suite bench``'s
 floor section; autograd-level counters do not see NumPy).
@@ -54,36 +56,52 @@ def _array(tensor: torch.Tensor) -> np.ndarray:
     return tensor.detach().numpy()
 
 
-def _contiguous_array(tensor: torch.Tensor) -> np.ndarray:
-    # Incoming gradients can be broadcast views (stride 0), which BLAS cannot read.
-    return tensor.detach().contiguous().numpy()
-
-
-def _swap_last(array: np.ndarray) -> np.ndarray:
-    return np.swapaxes(array, -1, -2)
-
-
-class _Affine(torch.autograd.Function):
-    """x @ weight + bias for x (..., B, in), weight (..., in, out), bias broadcast to the output."""
+class _Product(torch.autograd.Function):
+    """left @ right for left (..., B, in), right (..., in, out). Its backward is two more
+    of these products, so it differentiates again (CPO's Fisher-vector products)."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(x, weight)
-        ctx.bias_shape = bias.shape
-        return _matmul(_array(x), _array(weight)).add_(bias)
+    def forward(ctx, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(left, right)
+        return _matmul(_array(left), _array(right))
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        x, weight = ctx.saved_tensors
-        upstream = _contiguous_array(grad)
-        grad_x = grad_weight = grad_bias = None
+        left, right = ctx.saved_tensors
+        # Incoming gradients can be broadcast views (stride 0), which BLAS cannot read.
+        grad = grad.contiguous()
+        grad_left = grad_right = None
         if ctx.needs_input_grad[0]:
-            grad_x = _matmul(upstream, _swap_last(_array(weight)))
+            grad_left = _Product.apply(grad, right.transpose(-1, -2))
         if ctx.needs_input_grad[1]:
-            grad_weight = _matmul(_swap_last(_array(x)), upstream)
-        if ctx.needs_input_grad[2]:
+            grad_right = _Product.apply(left.transpose(-1, -2), grad)
+        return grad_left, grad_right
+
+
+class _Affine(torch.autograd.Function):
+    """left @ right + bias in one autograd node (an add node less per layer: about 5 %
+    of a SAC step here); bias broadcast to the output, or None."""
+
+    @staticmethod
+    def forward(ctx, left: torch.Tensor, right: torch.Tensor, bias: torch.Tensor | None):
+        ctx.save_for_backward(left, right)
+        ctx.bias_shape = None if bias is None else bias.shape
+        out = _matmul(_array(left), _array(right))
+        return out if bias is None else out.add_(bias)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        grad_left, grad_right = _Product.backward(ctx, grad)
+        grad_bias = None
+        if ctx.bias_shape is not None and ctx.needs_input_grad[2]:
             grad_bias = grad.sum_to_size(ctx.bias_shape)
-        return grad_x, grad_weight, grad_bias
+        return grad_left, grad_right, grad_bias
+
+
+def product(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """``left @ right`` through NumPy's OpenBLAS, differentiable (twice and more):
+    (..., B, in) @ (..., in, out), stacks of the same shape on both sides."""
+    return _Product.apply(left, right)
 
 
 def batched_affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
@@ -100,6 +118,7 @@ def product_into(left: torch.Tensor, right: torch.Tensor, out: torch.Tensor) -> 
     return out
 
 
-def affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """``torch.addmm(bias, x, weight)``: x (N, in), weight (in, out), bias (out,) -> (N, out)."""
-    return _Affine.apply(x, weight, bias)
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``torch.nn.functional.linear``: x (..., in), weight (out, in), bias (out,) -> (..., out),
+    its products through NumPy's OpenBLAS."""
+    return _Affine.apply(x, weight.t(), bias)

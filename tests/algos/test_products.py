@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from algos.common.products import COUNTER, affine, batched_affine, product_into
+from algos.common.products import COUNTER, batched_affine, linear, product, product_into
 
 U = np.finfo(np.float32).eps / 2  # unit roundoff of float32
 
@@ -49,12 +49,12 @@ def test_batched_affine_and_its_gradients_are_within_the_rounding_bound(shape):
         assert np.all(error <= _bound(length, magnitude.numpy()))
 
 
-def test_affine_is_addmm_within_the_rounding_bound_and_product_into_is_mm():
+def test_linear_is_f_linear_within_the_rounding_bound_and_product_into_is_mm():
     generator = torch.Generator().manual_seed(1)
     x, w, b = (torch.randn(40, 23, generator=generator), torch.randn(23, 7, generator=generator),
                torch.randn(7, generator=generator))
     magnitude = (x.abs().double() @ w.abs().double() + b.abs().double()).numpy()
-    error = np.abs(affine(x, w, b).double() - _exact_affine(x, w, b)).numpy()
+    error = np.abs(linear(x, w.t(), b).double() - _exact_affine(x, w, b)).numpy()
     assert np.all(error <= _bound(23, magnitude))
     out = torch.empty(40, 7)
     assert product_into(x, w, out) is out
@@ -88,3 +88,26 @@ def test_the_counter_sees_the_forward_and_both_backward_products():
     finally:
         COUNTER.enabled = False
     assert COUNTER.multiply_adds == 3 * 5 * 256 * 64 * 32
+
+
+def test_the_product_differentiates_twice_as_torch_matmul_does():
+    """A Hessian-vector product through two layers (what CPO's Fisher-vector product
+    does): within the rounding bound of float32 of the one torch's matmul gives."""
+    generator = torch.Generator().manual_seed(4)
+    x = torch.randn(64, 6, generator=generator)
+    start = [torch.randn(6, 16, generator=generator), torch.randn(16, 3, generator=generator)]
+    vector = [torch.randn_like(w) for w in start]
+    results = []
+    for multiply in (product, torch.matmul):
+        weights = [w.clone().double().requires_grad_() if multiply is torch.matmul
+                   else w.clone().requires_grad_() for w in start]
+        inputs = x.double() if multiply is torch.matmul else x
+        loss = torch.tanh(multiply(torch.tanh(multiply(inputs, weights[0])), weights[1])).pow(2).sum()
+        grads = torch.autograd.grad(loss, weights, create_graph=True)
+        dot = sum((g * v.to(g.dtype)).sum() for g, v in zip(grads, vector, strict=True))
+        results.append(torch.autograd.grad(dot, weights))
+    for got, exact in zip(*results, strict=True):
+        scale = exact.abs().max().item()
+        # The chain is about ten products of at most 64 terms and a dozen elementwise
+        # steps, each at most ~65 unit roundoffs of the scale: 2000 u bounds it with room.
+        assert (got.double() - exact).abs().max().item() <= 2000 * U * scale
