@@ -80,7 +80,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -90,22 +89,14 @@ import numpy as np
 import torch
 
 from algos.common.ahp import ahp_weights
-from algos.common.ensemble import (
-    BatchedQEnsemble,
-    BatchedSquashedGaussianActor,
-    build_members,
-)
-from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.lagrange import LagrangeMultiplier
 from algos.common.networks import (
     LOG_STD_MAX,
     LOG_STD_MIN,
     ActionScale,
     SquashedGaussianActor,
-    TwinQ,
     frozen_parameters,
     gradient_steps_due,
-    target_copy,
 )
 from algos.common.sac_family import (
     TWIN_AGGREGATIONS,
@@ -113,14 +104,13 @@ from algos.common.sac_family import (
     MemberBatch,
     MemberStreams,
     SACConfig,
+    SACFamilyLearner,
     actor_loss,
     aggregate_twin,
     bellman_target,
     lockstep_steps,
     member_streams,
     soft_critic_target,
-    temperature_gradient,
-    temperature_loss,
     twin_critic_loss,
 )
 from algos.common.schedules import (
@@ -451,7 +441,7 @@ class CriticLosses:
     q: torch.Tensor  # (K, H, B) the pre-update critics at (s, a), detached
 
 
-class DSAHPSACLearner:
+class DSAHPSACLearner(SACFamilyLearner):
     """K DS-AHP-SAC learners (SPEC 4.2), or K no-ds learners, as one ensemble: networks,
     optimisers, the gradient step.
 
@@ -464,65 +454,13 @@ class DSAHPSACLearner:
     def __init__(
         self, *, obs_dim: int, act_dim: int, config: DSAHPSACConfig, network_seeds: Sequence[int]
     ) -> None:
-        if not network_seeds:
-            raise SuiteError("a learner needs at least one member")
-        self.config = config
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.members = len(network_seeds)
+        # The order of the draws from a network seed: actor, navigation twin, safety
+        # twin; (K, H, B) values: heads 0, 1 navigation, 2, 3 safety (dual stream only).
+        super().__init__(
+            obs_dim=obs_dim, act_dim=act_dim, config=config, network_seeds=network_seeds,
+            update_generators=None, twins=2 if config.dual_stream else 1,
+        )
         self.dual_stream = config.dual_stream
-
-        def build() -> tuple[SquashedGaussianActor, list[TwinQ]]:
-            # The order of the draws from the network seed: actor, navigation twin, safety twin.
-            actor = SquashedGaussianActor(
-                obs_dim,
-                act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_min,
-                config.log_std_max,
-            )
-            streams = [TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)]
-            if config.dual_stream:
-                streams.append(TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation))
-            return actor, streams
-
-        built = build_members(network_seeds, build)
-        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in built])
-        # (K, H, B) values: heads 0, 1 navigation; 2, 3 safety (dual stream only).
-        self.critic = BatchedQEnsemble.from_twin_qs(
-            [streams for _, streams in built],
-            obs_dim=obs_dim,
-            act_dim=act_dim,
-            activation=config.activation,
-        )
-        self.critic_target = target_copy(self.critic)
-        self._critic_parameters = list(self.critic.parameters())
-        # alpha_k = exp(log_alpha[k]), (K,).
-        initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
-        self.log_alpha = torch.full(
-            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
-        )
-        # Each group one flat buffer (algos.common.flat): one fused Adam call, one
-        # zeroing and one target lerp per step. Adam is elementwise, so over the
-        # stacked members (and both streams) it is one Adam per member and stream.
-        self._actor_flat = FlatParameters(self.actor.parameters())
-        self._critic_flat = FlatParameters(self._critic_parameters)
-        self._target_flat = FlatParameters(self.critic_target.parameters(), gradients=False)
-        self.actor_optimizer = flat_adam((self._actor_flat, config.actor_lr))
-        self.critic_optimizer = flat_adam((self._critic_flat, config.critic_lr))
-        self._alpha_flat = FlatParameters([self.log_alpha]) if config.autotune_alpha else None
-        self.alpha_optimizer = (
-            None if self._alpha_flat is None else flat_adam((self._alpha_flat, config.alpha_lr))
-        )
-        self.target_entropy = (
-            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
-        )
-
-    @property
-    def alpha(self) -> torch.Tensor:
-        """alpha per member, detached, (K,)."""
-        return self.log_alpha.detach().exp()
 
     def critic_losses(
         self,
@@ -610,34 +548,27 @@ class DSAHPSACLearner:
         a' ~ pi(.|s') and a~ ~ pi(.|s); ``weights`` (K, B) or None. Gradients are
         zeroed in place, one flat buffer per group (they are views of it).
         """
-        config = self.config
         alpha = self.alpha  # (K,) fixed for this step
 
         # (4.2a-c), or (4.3-single) in no-ds
         losses = self.critic_losses(
             batch, alpha=alpha, lam=lam, next_noise=next_noise, weights=weights
         )
-        self._critic_flat.zero_grad()
-        losses.total.sum().backward()
-        self.critic_optimizer.step()
+        self.critic_step(losses.total)
 
         # (4.2d) actor, through the updated critics (their weights frozen here)
         with frozen_parameters(self._critic_parameters):
             loss_actor, log_prob = self.actor_losses(batch.obs, alpha=alpha, lam=lam, noise=noise)
-            self._actor_flat.zero_grad()
-            loss_actor.sum().backward()
-            self.actor_optimizer.step()
+            self.actor_step(loss_actor)
 
         # (4.2e) temperature, by its closed-form gradient; (4.2f) both streams' targets
         log_prob = log_prob.detach()  # (K, B)
         diagnostics: dict[str, torch.Tensor] = {}
-        if self.alpha_optimizer is not None:
-            diagnostics["alpha_loss"] = temperature_loss(
-                self.log_alpha.detach(), log_prob, self.target_entropy
-            )  # (K,) before the step
-            self.log_alpha.grad.copy_(temperature_gradient(log_prob, self.target_entropy))
-            self.alpha_optimizer.step()
-        flat_polyak_(self._target_flat, self._critic_flat, config.tau)
+        alpha_loss = self.temperature_step(log_prob)
+        if alpha_loss is not None:
+            diagnostics["alpha_loss"] = alpha_loss  # (K,) before the step
+        self.update_target()
+        self.gradient_updates += 1
 
         head_means = losses.q.mean(dim=-1)  # (K, H)
         diagnostics.update(
@@ -990,17 +921,7 @@ class DSAHPSAC:
         return copy.deepcopy(
             {
                 "members": members,
-                "actor": learner.actor.state_dict(),
-                "critic": learner.critic.state_dict(),
-                "critic_target": learner.critic_target.state_dict(),
-                "actor_optimizer": learner.actor_optimizer.state_dict(),
-                "critic_optimizer": learner.critic_optimizer.state_dict(),
-                "log_alpha": learner.log_alpha.detach(),
-                "alpha_optimizer": (
-                    None
-                    if learner.alpha_optimizer is None
-                    else learner.alpha_optimizer.state_dict()
-                ),
+                **learner.networks_state(),
                 "batch": dict(self._batch_tensors),
                 "next_noise": self.next_noise,
                 "noise": self.noise,
@@ -1015,21 +936,14 @@ class DSAHPSAC:
                 f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
             )
         learner = self.learner
-        learner.actor.load_state_dict(state["actor"])
-        learner.critic.load_state_dict(state["critic"])
-        learner.critic_target.load_state_dict(state["critic_target"])
-        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        learner.load_networks_state(state)
         with torch.no_grad():
-            learner.log_alpha.copy_(state["log_alpha"])
             for name, tensor in self._batch_tensors.items():
                 tensor.copy_(state["batch"][name])
             self.next_noise.copy_(state["next_noise"])
             self.noise.copy_(state["noise"])
             if self.batch_weights is not None:
                 self.batch_weights.copy_(state["weights"])
-        if learner.alpha_optimizer is not None:
-            learner.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
         for k, (member, saved) in enumerate(zip(self.member_states, state["members"])):
             member.replay.load_state_dict(saved["replay"])
             counters = saved["counters"]

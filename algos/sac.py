@@ -25,7 +25,6 @@ it as a :class:`suite.types.SeedBatchedAlgorithm`, which
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -35,31 +34,21 @@ import numpy as np
 import torch
 
 from algos.common.buffers import Batch, ReplayBuffer
-from algos.common.ensemble import (
-    BatchedQEnsemble,
-    BatchedSquashedGaussianActor,
-    build_members,
-)
-from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.networks import (
     ActionScale,
     SquashedGaussianActor,
-    TwinQ,
     frozen_parameters,
     gradient_steps_due,
-    target_copy,
 )
 from algos.common.sac_family import (
     DeterministicActorPolicy,
     MemberBatch,
     MemberStreams,
     SACConfig,
+    SACFamilyLearner,
     actor_loss,
     lockstep_steps,
-    member_streams,
     soft_critic_target,
-    temperature_gradient,
-    temperature_loss,
     twin_critic_loss,
 )
 from suite.errors import SuiteError
@@ -72,8 +61,8 @@ __all__ = ["SAC", "SACConfig", "SACLearner"]
 # ---------------------------------------------------------------------------
 
 
-class SACLearner:
-    """K SAC learners (SPEC 4.1) as one ensemble: networks, optimisers, the gradient step.
+class SACLearner(SACFamilyLearner):
+    """K SAC learners (SPEC 4.1) as one ensemble: one twin Q per member, the gradient step.
 
     Member k's actor, then its twin Q, are initialised under ``torch_seeded`` from
     ``network_seeds[k]``; it draws its update noise from ``update_generators[k]``.
@@ -88,78 +77,10 @@ class SACLearner:
         network_seeds: Sequence[int],
         update_generators: Sequence[torch.Generator],
     ) -> None:
-        if len(network_seeds) != len(update_generators) or not network_seeds:
-            raise SuiteError(
-                "a batched learner needs one network seed and one generator per member"
-            )
-        self.config = config
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.members = len(network_seeds)
-        self.update_generators = list(update_generators)
-
-        def build() -> tuple[SquashedGaussianActor, TwinQ]:
-            # The construction order: the actor, then the twin Q.
-            actor = SquashedGaussianActor(
-                obs_dim,
-                act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_min,
-                config.log_std_max,
-            )
-            return actor, TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)
-
-        unbatched = build_members(network_seeds, build)
-        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in unbatched])
-        self.critic = BatchedQEnsemble.from_twin_qs(
-            [[critic] for _, critic in unbatched],
-            obs_dim=obs_dim,
-            act_dim=act_dim,
-            activation=config.activation,
+        super().__init__(
+            obs_dim=obs_dim, act_dim=act_dim, config=config, network_seeds=network_seeds,
+            update_generators=update_generators, twins=1,
         )
-        self.critic_target = target_copy(self.critic)
-        # alpha_k = exp(log_alpha[k]), (K,).
-        initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
-        self.log_alpha = torch.full(
-            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
-        )
-        # Each group one flat buffer (algos.common.flat): one fused Adam call, one
-        # zeroing and one target lerp per step; Adam is elementwise, so over the
-        # stacked members it is K independent Adams.
-        self._actor_flat = FlatParameters(self.actor.parameters())
-        self._critic_flat = FlatParameters(self.critic.parameters())
-        self._target_flat = FlatParameters(self.critic_target.parameters(), gradients=False)
-        self.actor_optimizer = flat_adam((self._actor_flat, config.actor_lr))
-        self.critic_optimizer = flat_adam((self._critic_flat, config.critic_lr))
-        self._alpha_flat = FlatParameters([self.log_alpha]) if config.autotune_alpha else None
-        self.alpha_optimizer = (
-            None if self._alpha_flat is None else flat_adam((self._alpha_flat, config.alpha_lr))
-        )
-        self.target_entropy = (
-            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
-        )
-        self.gradient_updates = 0
-
-    @classmethod
-    def from_rngs(
-        cls, *, obs_dim: int, act_dim: int, config: SACConfig, rngs: Sequence[np.random.Generator]
-    ) -> tuple[SACLearner, list[MemberStreams]]:
-        """A learner whose member k is built from ``rngs[k]``, and the members' streams."""
-        streams = [member_streams(rng) for rng in rngs]
-        learner = cls(
-            obs_dim=obs_dim,
-            act_dim=act_dim,
-            config=config,
-            network_seeds=[stream.network_seed for stream in streams],
-            update_generators=[stream.update_generator for stream in streams],
-        )
-        return learner, streams
-
-    @property
-    def alpha(self) -> torch.Tensor:
-        """alpha per member, detached, (K,)."""
-        return self.log_alpha.detach().exp()
 
     def gradient_step(self, batch: MemberBatch) -> dict[str, torch.Tensor]:
         """One SAC gradient step for every member; diagnostics are detached (K,) tensors.
@@ -186,30 +107,23 @@ class SACLearner:
             )  # (K, B)
         q = self.critic(batch.obs, batch.action)  # (K, 2, B)
         loss_critic = twin_critic_loss(q, target)  # (K,)
-        self._critic_flat.zero_grad()
-        loss_critic.sum().backward()
-        self.critic_optimizer.step()
+        self.critic_step(loss_critic)
 
         # (4.1c) actor, through the updated critics (their weights frozen here)
-        with frozen_parameters(self.critic):
+        with frozen_parameters(self._critic_parameters):
             action, log_prob = self.actor.sample(batch.obs, generators=self.update_generators)
             q_pi = self.critic(batch.obs, action)  # (K, 2, B)
             min_q_pi = torch.minimum(q_pi[:, 0], q_pi[:, 1])  # (K, B)
             loss_actor = actor_loss(log_prob, min_q_pi, alpha[:, None])  # (K,)
-            self._actor_flat.zero_grad()
-            loss_actor.sum().backward()
-            self.actor_optimizer.step()
+            self.actor_step(loss_actor)
 
         # (4.1d) temperature, by its closed-form gradient; (4.1e) targets
         log_prob = log_prob.detach()  # (K, B)
         diagnostics = {}
-        if self.alpha_optimizer is not None:
-            diagnostics["alpha_loss"] = temperature_loss(
-                self.log_alpha.detach(), log_prob, self.target_entropy
-            )  # (K,) before the step
-            self.log_alpha.grad.copy_(temperature_gradient(log_prob, self.target_entropy))
-            self.alpha_optimizer.step()
-        flat_polyak_(self._target_flat, self._critic_flat, config.tau)
+        alpha_loss = self.temperature_step(log_prob)
+        if alpha_loss is not None:
+            diagnostics["alpha_loss"] = alpha_loss  # (K,) before the step
+        self.update_target()
         self.gradient_updates += 1
 
         diagnostics.update(
@@ -399,18 +313,7 @@ class SAC:
             )
         return copy.deepcopy(
             {
-                "actor": learner.actor.state_dict(),
-                "critic": learner.critic.state_dict(),
-                "critic_target": learner.critic_target.state_dict(),
-                "actor_optimizer": learner.actor_optimizer.state_dict(),
-                "critic_optimizer": learner.critic_optimizer.state_dict(),
-                "log_alpha": learner.log_alpha.detach(),
-                "alpha_optimizer": (
-                    None
-                    if learner.alpha_optimizer is None
-                    else learner.alpha_optimizer.state_dict()
-                ),
-                "gradient_updates": learner.gradient_updates,
+                **learner.networks_state(),
                 "members": members,
             }
         )
@@ -422,16 +325,7 @@ class SAC:
                 f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
             )
         learner = self.learner
-        learner.actor.load_state_dict(state["actor"])
-        learner.critic.load_state_dict(state["critic"])
-        learner.critic_target.load_state_dict(state["critic_target"])
-        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        with torch.no_grad():
-            learner.log_alpha.copy_(state["log_alpha"])
-        if learner.alpha_optimizer is not None:
-            learner.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
-        learner.gradient_updates = int(state["gradient_updates"])
+        learner.load_networks_state(state)
         for member, saved in zip(self._members, state["members"]):
             member.buffer.load_state_dict(saved["buffer"])
             counters = saved["counters"]

@@ -58,9 +58,8 @@ Why the code is shaped so:
   is two critics' Adams at one ``critic_lr`` (Adam is elementwise and their
   step counts are equal); one backward of L_r + L_c gives each head exactly the
   gradient of its own loss, since the two losses reach disjoint heads.
-- alpha's Adam is a second parameter group of the actor's, so one optimiser
-  step moves both: log_alpha's gradient is closed-form in the actor pass's
-  log pi, and the actor loss uses alpha from the step's start.
+- log_alpha's gradient is closed-form in the actor pass's log pi, and the
+  actor loss uses alpha from the step's start.
 - A step's two noise draws per member go into one preallocated tensor and the
   members' mini-batches into preallocated arrays; each parameter group is one
   flat buffer (:mod:`algos.common.flat`): one zeroing, one fused Adam call.
@@ -88,20 +87,12 @@ import numpy as np
 import torch
 
 from algos.common.buffers import ReplayBuffer
-from algos.common.ensemble import (
-    BatchedQEnsemble,
-    BatchedSquashedGaussianActor,
-    build_members,
-)
-from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.lagrange import LagrangeMultiplier
 from algos.common.networks import (
     ActionScale,
     SquashedGaussianActor,
-    TwinQ,
     frozen_parameters,
     gradient_steps_due,
-    target_copy,
 )
 from algos.common.sac_family import (
     TWIN_AGGREGATIONS,
@@ -109,14 +100,12 @@ from algos.common.sac_family import (
     MemberBatch,
     MemberStreams,
     SACConfig,
+    SACFamilyLearner,
     actor_loss,
     aggregate_twin,
     bellman_target,
     lockstep_steps,
-    member_streams,
     soft_critic_target,
-    temperature_gradient,
-    temperature_loss,
     twin_critic_loss,
 )
 from suite.errors import SuiteError
@@ -293,7 +282,7 @@ class CriticLosses:
     q: torch.Tensor  # (K, H, B) every head at (s, a), detached
 
 
-class SACLagrangianLearner:
+class SACLagrangianLearner(SACFamilyLearner):
     """K SAC-Lagrangian learners (SPEC 4.3, either form) as one ensemble: networks,
     optimisers and the gradient step; the multipliers are the caller's (lam per step).
 
@@ -311,95 +300,13 @@ class SACLagrangianLearner:
         network_seeds: Sequence[int],
         update_generators: Sequence[torch.Generator],
     ) -> None:
-        if len(network_seeds) != len(update_generators) or not network_seeds:
-            raise SuiteError(
-                "a batched learner needs one network seed and one generator per member"
-            )
-        self.config = config
-        self.obs_dim = int(obs_dim)
-        self.act_dim = int(act_dim)
-        self.members = len(network_seeds)
-        self.separate_cost_critic = config.separate_cost_critic
-        self.update_generators = list(update_generators)
-
-        def build() -> tuple[SquashedGaussianActor, list[TwinQ]]:
-            # The construction order: the actor, the reward twin, the cost twin.
-            actor = SquashedGaussianActor(
-                obs_dim,
-                act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_min,
-                config.log_std_max,
-            )
-            twins = [TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)]
-            if config.separate_cost_critic:
-                twins.append(TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation))
-            return actor, twins
-
-        unbatched = build_members(network_seeds, build)
-        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in unbatched])
         # Heads 0, 1: the reward twin (on r - lam c in the penalised form); 2, 3: the cost twin.
-        self.critic = BatchedQEnsemble.from_twin_qs(
-            [twins for _, twins in unbatched],
-            obs_dim=obs_dim,
-            act_dim=act_dim,
-            activation=config.activation,
+        super().__init__(
+            obs_dim=obs_dim, act_dim=act_dim, config=config, network_seeds=network_seeds,
+            update_generators=update_generators, twins=2 if config.separate_cost_critic else 1,
         )
-        self.critic_target = target_copy(self.critic)
-        self._critic_parameters = list(self.critic.parameters())
-        # alpha_k = exp(log_alpha[k]), (K,); its Adam is a second group of the actor's
-        # (its own lr and moments), so one optimiser step moves both.
-        initial = float(np.log(config.initial_alpha)) if config.initial_alpha > 0 else -float("inf")
-        self.log_alpha = torch.full(
-            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
-        )
-        # Each group one flat buffer (algos.common.flat): one fused Adam call per group,
-        # one zeroing and one target lerp per step; Adam is elementwise, so over the
-        # stacked members it is K independent Adams.
-        self._critic_flat = FlatParameters(self._critic_parameters)
-        self._target_flat = FlatParameters(self.critic_target.parameters(), gradients=False)
-        self.critic_optimizer = flat_adam((self._critic_flat, config.critic_lr))
-        self._actor_flat = FlatParameters(self.actor.parameters())
-        self._alpha_flat = FlatParameters([self.log_alpha]) if config.autotune_alpha else None
-        actor_groups = [(self._actor_flat, config.actor_lr)]
-        if self._alpha_flat is not None:
-            actor_groups.append((self._alpha_flat, config.alpha_lr))
-        self.actor_optimizer = flat_adam(*actor_groups)
-        self.target_entropy = (
-            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
-        )
-        self.gradient_updates = 0
+        self.separate_cost_critic = config.separate_cost_critic
         self._noise = torch.empty(2, self.members, config.batch_size, self.act_dim)
-
-    @classmethod
-    def from_rngs(
-        cls,
-        *,
-        obs_dim: int,
-        act_dim: int,
-        config: SACLagrangianConfig,
-        rngs: Sequence[np.random.Generator],
-    ) -> tuple[SACLagrangianLearner, list[MemberStreams]]:
-        """A learner whose member k is built from ``rngs[k]``, and the members' streams."""
-        streams = [member_streams(rng) for rng in rngs]
-        learner = cls(
-            obs_dim=obs_dim,
-            act_dim=act_dim,
-            config=config,
-            network_seeds=[stream.network_seed for stream in streams],
-            update_generators=[stream.update_generator for stream in streams],
-        )
-        return learner, streams
-
-    @property
-    def autotune_alpha(self) -> bool:
-        return self.log_alpha.requires_grad
-
-    @property
-    def alpha(self) -> torch.Tensor:
-        """alpha per member, detached, (K,)."""
-        return self.log_alpha.detach().exp()
 
     def draw_noise(self, batch_size: int) -> torch.Tensor:
         """A step's noise, (2, K, B, act_dim): [0] for a' at s', [1] for a~ at s, each
@@ -499,25 +406,19 @@ class SACLagrangianLearner:
         # (4.3a-c) or (4.3f): the critics, L_r + L_c in one backward (disjoint heads)
         losses = self.critic_losses(batch, noise[0], alpha, lam)
         total = losses.reward if losses.cost is None else losses.reward + losses.cost
-        self._critic_flat.zero_grad()
-        total.sum().backward()
-        self.critic_optimizer.step()
+        self.critic_step(total)
 
         # (4.3d) or (4.1c): the actor, through the updated critics (their weights frozen
-        # here); (4.3e) alpha by its closed-form gradient, in the same optimiser step
+        # here); (4.3e) alpha by its closed-form gradient
         with frozen_parameters(self._critic_parameters):
             loss_actor, log_prob = self.actor_losses(batch.obs, noise[1], alpha, lam)
-            self._actor_flat.zero_grad()
-            loss_actor.sum().backward()
+            self.actor_step(loss_actor)
         log_prob = log_prob.detach()  # (K, B)
         diagnostics: dict[str, torch.Tensor] = {}
-        if self.autotune_alpha:
-            diagnostics["alpha_loss"] = temperature_loss(
-                self.log_alpha.detach(), log_prob, self.target_entropy
-            )  # (K,) before the step
-            self.log_alpha.grad.copy_(temperature_gradient(log_prob, self.target_entropy))
-        self.actor_optimizer.step()
-        flat_polyak_(self._target_flat, self._critic_flat, self.config.tau)
+        alpha_loss = self.temperature_step(log_prob)
+        if alpha_loss is not None:
+            diagnostics["alpha_loss"] = alpha_loss  # (K,) before the step
+        self.update_target()
         self.gradient_updates += 1
 
         head_means = losses.q.mean(dim=-1)  # (K, H)
@@ -825,13 +726,7 @@ class SACLagrangian:
         return copy.deepcopy(
             {
                 "critic_mode": self.config.critic,
-                "actor": learner.actor.state_dict(),
-                "critic": learner.critic.state_dict(),
-                "critic_target": learner.critic_target.state_dict(),
-                "actor_optimizer": learner.actor_optimizer.state_dict(),
-                "critic_optimizer": learner.critic_optimizer.state_dict(),
-                "log_alpha": learner.log_alpha.detach(),
-                "gradient_updates": learner.gradient_updates,
+                **learner.networks_state(),
                 "members": members,
             }
         )
@@ -848,14 +743,7 @@ class SACLagrangian:
                 f"a {self.config.critic!r} one"
             )
         learner = self.learner
-        learner.actor.load_state_dict(state["actor"])
-        learner.critic.load_state_dict(state["critic"])
-        learner.critic_target.load_state_dict(state["critic_target"])
-        learner.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        with torch.no_grad():
-            learner.log_alpha.copy_(state["log_alpha"])
-        learner.gradient_updates = int(state["gradient_updates"])
+        learner.load_networks_state(state)
         for arrays in self._batch_arrays.values():
             arrays[...] = 0.0
         for k, (member, saved) in enumerate(zip(self._members, state["members"])):

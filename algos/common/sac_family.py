@@ -9,11 +9,14 @@ by :func:`suite.batched.train_seed_batched`. Here, once:
   inputs and (K, B) inputs: (4.1a)-(4.1d) and the twin aggregation;
 - the per-member bookkeeping: the random streams a member draws in its order
   (:class:`MemberStreams`), the stacked mini-batch (:class:`MemberBatch`), the
-  update schedule's lockstep check, and a finished member's final policy.
+  update schedule's lockstep check, and a finished member's final policy;
+- the trained tensors of SAC, DS-AHP-SAC and both SAC-Lagrangians, their
+  optimiser steps and their state (:class:`SACFamilyLearner`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +25,16 @@ import numpy as np
 import torch
 
 from algos.common.buffers import DEFAULT_CAPACITY, Batch
-from algos.common.networks import LOG_STD_MAX, LOG_STD_MIN, ActionScale, SquashedGaussianActor
+from algos.common.ensemble import BatchedQEnsemble, BatchedSquashedGaussianActor, build_members
+from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
+from algos.common.networks import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    ActionScale,
+    SquashedGaussianActor,
+    TwinQ,
+    target_copy,
+)
 from algos.common.seeding import derive_seed, load_streams_state, streams_state, torch_generator
 from suite.errors import SuiteError
 from suite.types import EpisodeRecord, Transition
@@ -273,3 +285,162 @@ class DeterministicActorPolicy:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])
+
+
+# ---------------------------------------------------------------------------
+# The learner's trained tensors
+# ---------------------------------------------------------------------------
+
+
+class SACFamilyLearner:
+    """What every SAC-family learner (SAC, DS-AHP-SAC, both SAC-Lagrangians) holds for
+    its K members: a squashed-Gaussian actor, a critic ensemble of ``twins`` twin Qs
+    per member (heads 2 t, 2 t + 1 for twin t) and its target copy, and log alpha
+    (K,); each group one flat buffer with its fused Adam (:mod:`algos.common.flat`).
+
+    Member k's actor, then its twins in order, are initialised under
+    ``torch_seeded`` from ``network_seeds[k]``; it draws its update noise from
+    ``update_generators[k]``. A subclass writes the gradient step of its losses
+    with :meth:`critic_step`, :meth:`actor_step`, :meth:`temperature_step` and
+    :meth:`update_target`.
+    """
+
+    def __init__(
+        self,
+        *,
+        obs_dim: int,
+        act_dim: int,
+        config: SACConfig,
+        network_seeds: Sequence[int],
+        update_generators: Sequence[torch.Generator] | None,
+        twins: int,
+    ) -> None:
+        if not network_seeds or (
+            update_generators is not None and len(network_seeds) != len(update_generators)
+        ):
+            raise SuiteError(
+                "a learner needs at least one member: one network seed (and one generator) each"
+            )
+        self.config = config
+        self.obs_dim = int(obs_dim)
+        self.act_dim = int(act_dim)
+        self.members = len(network_seeds)
+        # None: the caller draws the step's noise and passes it in (DS-AHP-SAC).
+        self.update_generators = None if update_generators is None else list(update_generators)
+
+        def build() -> tuple[SquashedGaussianActor, list[TwinQ]]:
+            actor = SquashedGaussianActor(
+                obs_dim, act_dim, config.actor_hidden, config.activation,
+                config.log_std_min, config.log_std_max,
+            )
+            return actor, [
+                TwinQ(obs_dim, act_dim, config.critic_hidden, config.activation)
+                for _ in range(twins)
+            ]
+
+        built = build_members(network_seeds, build)
+        self.actor = BatchedSquashedGaussianActor.from_actors([actor for actor, _ in built])
+        self.critic = BatchedQEnsemble.from_twin_qs(
+            [member_twins for _, member_twins in built],
+            obs_dim=obs_dim, act_dim=act_dim, activation=config.activation,
+        )
+        self.critic_target = target_copy(self.critic)
+        self._critic_parameters = list(self.critic.parameters())
+        # alpha_k = exp(log_alpha[k]), (K,).
+        initial = math.log(config.initial_alpha) if config.initial_alpha > 0 else -math.inf
+        self.log_alpha = torch.full(
+            (self.members,), initial, dtype=torch.float32, requires_grad=config.autotune_alpha
+        )
+        # Adam is elementwise, so over the stacked members it is K independent Adams.
+        self._actor_flat = FlatParameters(self.actor.parameters())
+        self._critic_flat = FlatParameters(self._critic_parameters)
+        self._target_flat = FlatParameters(self.critic_target.parameters(), gradients=False)
+        self._alpha_flat = FlatParameters([self.log_alpha]) if config.autotune_alpha else None
+        self.actor_optimizer = flat_adam((self._actor_flat, config.actor_lr))
+        self.critic_optimizer = flat_adam((self._critic_flat, config.critic_lr))
+        self.alpha_optimizer = (
+            None if self._alpha_flat is None else flat_adam((self._alpha_flat, config.alpha_lr))
+        )
+        self.target_entropy = (
+            -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
+        )
+        self.gradient_updates = 0
+
+    @classmethod
+    def from_rngs(
+        cls, *, obs_dim: int, act_dim: int, config: SACConfig, rngs: Sequence[np.random.Generator]
+    ) -> tuple[Any, list[MemberStreams]]:
+        """A learner whose member k is built from ``rngs[k]``, and the members' streams."""
+        streams = [member_streams(rng) for rng in rngs]
+        learner = cls(
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            config=config,
+            network_seeds=[stream.network_seed for stream in streams],
+            update_generators=[stream.update_generator for stream in streams],
+        )
+        return learner, streams
+
+    @property
+    def autotune_alpha(self) -> bool:
+        return self.alpha_optimizer is not None
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        """alpha per member, detached, (K,)."""
+        return self.log_alpha.detach().exp()
+
+    def critic_step(self, loss: torch.Tensor) -> None:
+        """Zero the critics' gradients, backpropagate ``loss`` (K,) summed, step their Adam."""
+        self._critic_flat.zero_grad()
+        loss.sum().backward()
+        self.critic_optimizer.step()
+
+    def actor_step(self, loss: torch.Tensor) -> None:
+        """The same for the actor; call it with the critics frozen
+        (``frozen_parameters(self._critic_parameters)``)."""
+        self._actor_flat.zero_grad()
+        loss.sum().backward()
+        self.actor_optimizer.step()
+
+    def temperature_step(self, log_prob: torch.Tensor) -> torch.Tensor | None:
+        """(4.1d) alpha by its closed-form gradient at ``log_prob`` (K, B), detached;
+        the loss before the step (K,), or None when alpha is fixed."""
+        if self.alpha_optimizer is None:
+            return None
+        loss = temperature_loss(self.log_alpha.detach(), log_prob, self.target_entropy)
+        self.log_alpha.grad.copy_(temperature_gradient(log_prob, self.target_entropy))
+        self.alpha_optimizer.step()
+        return loss
+
+    def update_target(self) -> None:
+        """(4.1e) the target critics' polyak step."""
+        flat_polyak_(self._target_flat, self._critic_flat, self.config.tau)
+
+    def networks_state(self) -> dict[str, Any]:
+        """The trained tensors and optimiser states (not copied)."""
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "log_alpha": self.log_alpha.detach(),
+            "alpha_optimizer": (
+                None if self.alpha_optimizer is None else self.alpha_optimizer.state_dict()
+            ),
+            "gradient_updates": self.gradient_updates,
+        }
+
+    def load_networks_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`networks_state` gave."""
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        if self.alpha_optimizer is not None:
+            self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+        self.gradient_updates = int(state["gradient_updates"])

@@ -633,10 +633,10 @@ def test_no_gradient_crosses_members(critic):
             *learner.actor.parameters(), *learner.critic.parameters(),
             *learner.critic_target.parameters(), learner.log_alpha.detach(),
             *(moment
-              for optimizer, flats in (
-                  (learner.critic_optimizer, [learner._critic_flat]),
-                  (learner.actor_optimizer, [learner._actor_flat, learner._alpha_flat]))
-              for flat in flats
+              for optimizer, flat in (
+                  (learner.critic_optimizer, learner._critic_flat),
+                  (learner.actor_optimizer, learner._actor_flat),
+                  (learner.alpha_optimizer, learner._alpha_flat))
               for name, state in optimizer.state[flat.parameter].items() if name != "step"
               for moment in flat.unflatten(state)),
             *diagnostics.values(),
