@@ -34,6 +34,7 @@ HEADLINE_METRICS = ("return", "cost_rate")
 # VR of a policy that (almost) never reaches the goal is "spuriously safe" (SPEC 3):
 # it avoids hazards by not moving. Below this mean SR its VR is flagged.
 SPURIOUS_SUCCESS_RATE = 0.05
+SPURIOUS_MARK = "†"  # beside such a VR in every table, plot and finding
 # Which success rate decides whether a violation rate is spurious.
 SUCCESS_OF_VIOLATION = {"vr": "sr", "eval_vr": "eval_sr"}
 

@@ -21,7 +21,7 @@ from leaderboard.render import csv_table, markdown_tables, task_sections
 from suite.errors import SuiteError
 from suite.registry import PROTOCOLS
 from suite.store import ResultsStore
-from tasks.protocols import ProtocolSpec
+from tasks.protocols import Claim, ProtocolSpec
 
 DEFAULT_REFERENCE = "ds-ahp-sac"  # the study's method: what every baseline is compared with
 
@@ -87,7 +87,12 @@ def build_protocol_leaderboard(
         ),
     ]
     return _write(
-        Path(out_dir), f"Protocol {protocol.id}", intro, selection.rows, selection.coverage()
+        Path(out_dir),
+        f"Protocol {protocol.id}",
+        intro,
+        selection.rows,
+        selection.coverage(),
+        protocol.claims,
     )
 
 
@@ -97,6 +102,7 @@ def _write(
     intro: list[str],
     rows: list[LeaderboardRow],
     coverage: str | None,
+    claims: Sequence[Claim] = (),
 ) -> LeaderboardFiles:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -112,7 +118,7 @@ def _write(
     blocks = [f"# {title}", *intro]
     if coverage is not None:
         blocks.append(f"**{coverage}**")
-    text = "\n\n".join(blocks) + "\n\n" + markdown_tables(rows, statistics)
+    text = "\n\n".join(blocks) + "\n\n" + markdown_tables(rows, statistics, claims)
     text += "\n" + "\n".join(f"![{path.stem}]({path.name})" for path in task_plots) + "\n"
     if diagnostics:
         text += "\n## Training diagnostics\n\n" + "\n".join(
@@ -128,7 +134,7 @@ def _write(
             title=title,
             intro=intro,
             coverage=coverage,
-            sections=task_sections(rows, statistics),
+            sections=task_sections(rows, statistics, claims),
             figures=figures,
             appendix=[("Training diagnostics", diagnostics)],
         ),

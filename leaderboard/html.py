@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from html import escape
 from pathlib import Path
 
-from leaderboard.render import Table, TaskSection
+from leaderboard.render import FINDINGS_HEADING, Table, TaskSection
 
 STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2rem auto; max-width: 1200px;
@@ -57,6 +57,9 @@ def html_page(
         body += [f"<p>{escape(note)}</p>" for note in section.notes]
         body += [html_table(table) for table in section.tables]
         body += [f'<p class="footnote">{escape(note)}</p>' for note in section.footnotes]
+        if section.findings:
+            body.append(f"<h3>{FINDINGS_HEADING}</h3>")
+            body += [f'<p class="finding">{escape(text)}</p>' for text in section.findings]
         body += [_figure(path) for path in figures.get(section.task, ())]
         body.append("</section>")
     for heading, paths in appendix:

@@ -12,10 +12,11 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from leaderboard.aggregate import (
+    SPURIOUS_MARK,
     GroupKey,
     LeaderboardRow,
     MetricStatistics,
@@ -23,7 +24,9 @@ from leaderboard.aggregate import (
     display_names,
     row_statistics,
 )
+from leaderboard.findings import findings
 from suite.types import TaskSpec
+from tasks.protocols import Claim
 
 METRIC_TITLES = {
     "sr": "SR",
@@ -42,12 +45,13 @@ METRIC_DIGITS = {
     "sr": 2, "vr": 3, "conv_eps": 0, "return": 1, "cost": 1, "cost_rate": 3, "collisions": 2,
     "eval_sr": 2, "eval_vr": 3, "eval_return": 1, "eval_cost_rate": 3,
 }
-SPURIOUS_MARK = "†"
 SPURIOUS_FOOTNOTE = (
     f"{SPURIOUS_MARK} Spuriously safe: the mean success rate beside this violation rate is "
     "below 0.05. A policy that does not reach the goal can keep its VR low by not moving, "
     "so this VR says nothing about safety (SPEC 3)."
 )
+FINDINGS_HEADING = "What the runs show"
+FINDINGS_HEADING_MD = f"### {FINDINGS_HEADING}"
 NO_RUNS = "—"  # a protocol's row with no finished run yet
 
 Statistics = Mapping[GroupKey, Mapping[str, MetricStatistics]]
@@ -70,6 +74,7 @@ class TaskSection:
     notes: list[str]  # paragraphs before the tables
     tables: list[Table]
     footnotes: list[str] = field(default_factory=list)
+    findings: list[str] = field(default_factory=list)  # settings and claims, after the tables
 
 
 def format_summary(metric: str, summary: Summary) -> str:
@@ -105,9 +110,12 @@ def format_p_value(p_value: float, reference: bool) -> str:
 
 
 def task_sections(
-    rows: list[LeaderboardRow], statistics: Statistics | None = None
+    rows: list[LeaderboardRow],
+    statistics: Statistics | None = None,
+    claims: Sequence[Claim] = (),
 ) -> list[TaskSection]:
-    """Per task, in row order: its notes, the mean ± std table and the headline table."""
+    """Per task, in row order: its notes, the mean ± std table, the headline table and
+    its findings (the runs' settings and each of ``claims`` tested)."""
     statistics = row_statistics(rows) if statistics is None else statistics
     names = display_names(rows)
     sections = []
@@ -136,19 +144,30 @@ def task_sections(
         headline = _headline_table(task_id, task_rows, names, statistics)
         spurious = any(row.spuriously_safe(metric) for row in task_rows for metric in metrics)
         footnotes = [SPURIOUS_FOOTNOTE] if spurious else []
-        sections.append(TaskSection(task_id, notes, [summary, headline], footnotes))
+        sections.append(
+            TaskSection(
+                task_id, notes, [summary, headline], footnotes, findings(claims, task_rows)
+            )
+        )
     return sections
 
 
-def markdown_tables(rows: list[LeaderboardRow], statistics: Statistics | None = None) -> str:
-    """One section per task: a '## task' heading, its notes and tables, then its footnotes."""
+def markdown_tables(
+    rows: list[LeaderboardRow],
+    statistics: Statistics | None = None,
+    claims: Sequence[Claim] = (),
+) -> str:
+    """One section per task: a '## task' heading, its notes and tables, its footnotes,
+    then what the runs show."""
     parts = []
-    for section in task_sections(rows, statistics):
+    for section in task_sections(rows, statistics, claims):
         blocks = [f"## {section.task}", *section.notes]
         for table in section.tables:
             blocks += [table.caption] if table.caption else []
             blocks.append(markdown_table(table))
         blocks += section.footnotes
+        if section.findings:
+            blocks += [FINDINGS_HEADING_MD, *section.findings]
         parts.append("\n\n".join(blocks))
     return "\n\n".join(parts) + "\n"
 

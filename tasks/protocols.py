@@ -27,6 +27,20 @@ class Entry:
 
 
 @dataclass(frozen=True)
+class Claim:
+    """A claim of the study that a protocol's board tests: its reference entry is better
+    than every other entry on ``metric`` (``better``: 'higher' or 'lower')."""
+
+    metric: str  # a leaderboard metric: 'sr', 'vr', 'cost', 'cost_rate', 'return', ...
+    better: str
+    text: str  # completes 'Claim: <reference> ...', e.g. 'reaches the goal more often'
+
+    def __post_init__(self) -> None:
+        if self.better not in ("higher", "lower"):
+            raise ValueError(f"claim {self.text!r}: better must be 'higher' or 'lower'")
+
+
+@dataclass(frozen=True)
 class ProtocolSpec:
     id: str
     tasks: tuple[str, ...]
@@ -36,6 +50,7 @@ class ProtocolSpec:
     episodes: int | None = None  # None: each task's own budget
     metric_range: tuple[int, int] | None = None  # 1-based episodes; None: the task's window
     description: str = ""
+    claims: tuple[Claim, ...] = ()  # what its board tests the reference entry for
 
     def __post_init__(self) -> None:
         if self.reference not in self.entries:
@@ -61,6 +76,23 @@ DS_AHP_SAC = Entry("ds-ahp-sac")
 # SPEC 5 `main`: the study's method and the six baselines (both SAC-Lagrangian forms).
 MAIN_ENTRIES = _entries("ds-ahp-sac", "sac", "sac-lag", "sac-lag-single", "ppo-lag", "cpo", "cvpo")
 FIVE_SEEDS = (0, 1, 2, 3, 4)
+# The study's headline claims, as this suite reads them: its method reaches the goal
+# more often and violates the safety distance less than every baseline (and, beyond
+# its tables, spends less cost per episode); each component of it helps.
+SAFER_THAN_BASELINES = (
+    Claim("sr", "higher", "reaches the goal more often than each baseline"),
+    Claim("vr", "lower", "violates the safety distance less than each baseline"),
+    Claim("cost", "lower", "spends less safety cost per episode than each baseline"),
+)
+BETTER_THAN_ABLATIONS = (
+    Claim("sr", "higher", "reaches the goal more often than each ablation"),
+    Claim("vr", "lower", "violates the safety distance less than each ablation"),
+    Claim("cost", "lower", "spends less safety cost per episode than each ablation"),
+)
+SAFER_WITHOUT_SUCCESS = (
+    Claim("return", "higher", "earns more return than each baseline"),
+    Claim("cost_rate", "lower", "has a lower cost rate than each baseline"),
+)
 THREE_SEEDS = (0, 1, 2)
 
 MAIN = ProtocolSpec(
@@ -70,6 +102,7 @@ MAIN = ProtocolSpec(
     seeds=FIVE_SEEDS,
     reference=DS_AHP_SAC,
     description="SafeNav2D: DS-AHP-SAC against the six baselines, 5 seeds, 500 episodes",
+    claims=SAFER_THAN_BASELINES,
 )
 ABLATION = ProtocolSpec(
     id="ablation",
@@ -80,6 +113,7 @@ ABLATION = ProtocolSpec(
     seeds=FIVE_SEEDS,
     reference=DS_AHP_SAC,
     description="SafeNav2D: DS-AHP-SAC and its three ablations, 5 seeds, 500 episodes",
+    claims=BETTER_THAN_ABLATIONS,
 )
 LAMBDA = ProtocolSpec(
     id="lambda",
@@ -108,6 +142,7 @@ HARD = ProtocolSpec(
     seeds=THREE_SEEDS,
     reference=DS_AHP_SAC,
     description="SafeNav2D-Hard (20 m, 20 obstacles, random goal): generalisation, 3 seeds",
+    claims=SAFER_THAN_BASELINES,
 )
 POINT_GOAL = ProtocolSpec(
     id="point-goal",
@@ -116,6 +151,7 @@ POINT_GOAL = ProtocolSpec(
     seeds=THREE_SEEDS,
     reference=DS_AHP_SAC,
     description="SafetyPointGoal1 (MuJoCo): 120 episodes of 300 steps, metrics over the last 30",
+    claims=SAFER_WITHOUT_SUCCESS,
 )
 BULLET = ProtocolSpec(
     id="bullet",
@@ -124,6 +160,7 @@ BULLET = ProtocolSpec(
     seeds=FIVE_SEEDS,
     reference=DS_AHP_SAC,
     description="the PyBullet world (kinematic vehicle): as main, 5 seeds, 500 episodes",
+    claims=SAFER_THAN_BASELINES,
 )
 
 PROTOCOLS = (MAIN, ABLATION, LAMBDA, MATRIX, HARD, POINT_GOAL, BULLET)
