@@ -22,11 +22,14 @@ GOLDEN_FILE = Path(__file__).with_name("golden_runs.json")
 
 # Default configs at the task's own settings, 15 episodes: learning starts at step 1000
 # (the off-policy warm-up), so every off-policy run learns for about two thirds of it.
+# CVPO, whose update costs about 6 of SAC's, runs 8 (a few hundred updates).
 EPISODES = 15
 GOLDEN_JOBS = (
     Job("nav2d", "sac", 0, episodes=EPISODES),
     Job("nav2d", "ds-ahp-sac", 0, episodes=EPISODES),
     Job("nav2d", "sac-lag", 0, episodes=EPISODES),
+    Job("nav2d", "sac-lag-single", 0, episodes=EPISODES),
+    Job("nav2d", "cvpo", 0, episodes=8),
     Job("nav2d", "ppo-lag", 0, episodes=EPISODES),
     Job("nav2d", "cpo", 0, episodes=EPISODES),
     Job("nav2d-hard", "ds-ahp-sac", 0, episodes=EPISODES),
