@@ -78,7 +78,7 @@ import numpy as np
 
 from suite.errors import SuiteError
 from suite.memory import keep_freed_memory
-from suite.registry import ALGORITHMS, load_entry_point
+from suite.registry import ALGORITHMS, TASKS, load_entry_point
 from suite.rollout import train
 from suite.runner import Job, code_version, make_env, resolve
 from suite.seeding import run_seeds
@@ -332,6 +332,8 @@ def suite_env_ids() -> list[str]:
 
 def missing_engine(env_id: str) -> str | None:
     """Why ``env_id`` cannot be built here (an optional engine not installed), or None."""
+    import envs  # noqa: F401  (registers the ids)
+
     module = gym.spec(env_id).entry_point.partition(":")[0]
     if module == "envs.bullet_nav" and importlib.util.find_spec("pybullet") is None:
         from envs.bullet_world import INSTALL_HINT
@@ -420,10 +422,37 @@ class OneMember:
         self.batched.load_state_dict(state)
 
 
-def build_algorithm(algorithm_id: str) -> tuple[Any, gym.Env, Any]:
-    """(algorithm, env, resolved job) for ``nav2d``, built as ``suite.runner.execute`` does;
-    a batched algorithm as one member (:class:`OneMember`)."""
-    resolved = resolve(Job(BENCH_TASK, algorithm_id, 0))
+@dataclass(frozen=True)
+class BenchConfig:
+    """A learner measured on another task or config than its defaults on ``nav2d``."""
+
+    algorithm: str
+    variant: str  # the rows' variant column
+    task: str
+    overrides: tuple[tuple[str, Any], ...]
+    note: str
+
+
+# Issue 19's comparison: SAC-Lag doing the update work of OmniSafe 0.5.0's SACLag
+# defaults (an update every env step, [256, 256] actor and critics, batch 256) on the
+# standard SafetyPointGoal1 setting, where OmniSafe trained at 42 env steps/s on this
+# machine (one thread).
+OMNISAFE_SAC_LAG = BenchConfig(
+    "sac-lag", "omnisafe-work", "point-goal1-full",
+    (("actor_hidden", (256, 256)), ("critic_hidden", (256, 256)), ("batch_size", 256),
+     ("update_every", 1)),
+    "point-goal1-full, OmniSafe 0.5.0's SACLag update work: an update every env step, "
+    "[256, 256] networks, batch 256",
+)
+CONFIGURED = (OMNISAFE_SAC_LAG,)
+
+
+def build_algorithm(
+    algorithm_id: str, task: str = BENCH_TASK, overrides: tuple[tuple[str, Any], ...] = ()
+) -> tuple[Any, gym.Env, Any]:
+    """(algorithm, env, resolved job) for ``task`` (``nav2d``), built as
+    ``suite.runner.execute`` does; a batched algorithm as one member (:class:`OneMember`)."""
+    resolved = resolve(Job(task, algorithm_id, 0, overrides=overrides))
     env = make_env(resolved.task)
     spaces = {"observation_space": env.observation_space, "action_space": env.action_space}
     if ALGORITHMS.get(algorithm_id).batched:
@@ -471,8 +500,13 @@ def measure_updates(algorithm_id: str, budget: Budget) -> list[Row]:
     ]
 
 
-def measure_training(algorithm_id: str, budget: Budget) -> list[Row]:
-    algorithm, env, resolved = build_algorithm(algorithm_id)
+def measure_training(
+    algorithm_id: str, budget: Budget, config: BenchConfig | None = None
+) -> list[Row]:
+    algorithm, env, resolved = (
+        build_algorithm(algorithm_id) if config is None
+        else build_algorithm(algorithm_id, config.task, config.overrides)
+    )
     episode_steps = budget.train_episode_steps or resolved.task.max_episode_steps
     try:
         # Warm-up through the timing proxy: it says when learning is under way and
@@ -495,7 +529,10 @@ def measure_training(algorithm_id: str, budget: Budget) -> list[Row]:
     note = (f"windows of {episodes} episode{'s' * (episodes != 1)} "
             f"({episodes * episode_steps:,} env steps at most) "
             f"after {timed.env_steps:,} warm-up steps")
-    return [Row("train", algorithm_id, "default", "env_steps_per_second", "env steps/s",
+    variant = "default" if config is None else config.variant
+    if config is not None:
+        note = f"{config.note}; {note}"
+    return [Row("train", algorithm_id, variant, "env_steps_per_second", "env steps/s",
                 tuple(rates), note)]
 
 
@@ -531,11 +568,22 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
             measurements.append(Measurement(
                 "algos", f"{algorithm_id} updates",
                 lambda algorithm_id=algorithm_id: measure_updates(algorithm_id, budget)))
+    configured = []  # CONFIGURED, where its engine is installed (train and floor rows)
+    for config in CONFIGURED if {"train", "floor"} & set(sections) else ():
+        reason = missing_engine(TASKS.get(config.task).env_id)
+        if reason is None:
+            configured.append(config)
+        else:
+            skipped.append((f"{config.algorithm} {config.variant}", reason))
     if "train" in sections:
         for algorithm_id in train_ids():
             measurements.append(Measurement(
                 "train", f"{algorithm_id} training on {BENCH_TASK}",
                 lambda algorithm_id=algorithm_id: measure_training(algorithm_id, budget)))
+        for config in configured:
+            measurements.append(Measurement(
+                "train", f"{config.algorithm} training, {config.note}",
+                lambda config=config: measure_training(config.algorithm, budget, config)))
     if "batch" in sections:
         from suite.bench_batch import batch_ids, measure_seed_batch
 
@@ -552,6 +600,10 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
             measurements.append(Measurement(
                 "floor", f"{algorithm_id} update against its arithmetic floor",
                 lambda algorithm_id=algorithm_id: measure_floor(algorithm_id, budget, rates.get())))
+        for config in configured:
+            measurements.append(Measurement(
+                "floor", f"{config.algorithm} update against its floor, {config.note}",
+                lambda config=config: measure_floor(config.algorithm, budget, rates.get(), config)))
         for algorithm_id in batch_ids():
             measurements.append(Measurement(
                 "floor", f"{algorithm_id}: {budget.batch_members} seeds' update against their floor",

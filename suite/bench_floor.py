@@ -36,7 +36,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from suite.bench import Budget, Row
+    from suite.bench import BenchConfig, Budget, Row
 
 PEAK_SIZE = 1024
 UPDATE_SHAPE = (256, 64, 64)  # (rows, inner, columns)
@@ -145,11 +145,18 @@ class CountedUpdates:
         return diagnostics
 
 
-def measure_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) -> list[Row]:
+def measure_floor(
+    algorithm_id: str, budget: Budget, rates: dict[str, float], config: BenchConfig | None = None
+) -> list[Row]:
+    """One learned update of ``algorithm_id`` on nav2d (or as ``config`` says) against the
+    time of its products at ``rates``."""
     from suite.bench import Row, TimedUpdates, build_algorithm, train_until_learned
     from suite.rollout import train
 
-    algorithm, env, _ = build_algorithm(algorithm_id)
+    algorithm, env, _ = (
+        build_algorithm(algorithm_id) if config is None
+        else build_algorithm(algorithm_id, config.task, config.overrides)
+    )
     timed = TimedUpdates(algorithm)
     episode_steps = budget.update_episode_steps
     try:
@@ -168,7 +175,9 @@ def measure_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) ->
         f"{sum(flops) / 2e6:,.1f} M multiply-adds per update (matrix products, forward and "
         f"backward; {flops[1] / sum(flops):.0%} through NumPy); {rates_text(rates)}"
     )
-    variant = "default"
+    variant = "default" if config is None else config.variant
+    if config is not None:
+        note = f"{config.note}; {note}"
 
     def row(metric: str, unit: str, value: float) -> Row:
         return Row("floor", algorithm_id, variant, metric, unit, (value,), note, relative=False)

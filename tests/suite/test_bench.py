@@ -16,6 +16,7 @@ import pytest
 from envs import safety_gym
 from suite import bench
 from suite.cli import main
+from suite.registry import TASKS
 from tests.tiny import TINY
 
 SECTIONS = "envs,algos,train,batch,floor"
@@ -152,10 +153,31 @@ def test_a_run_of_one_section_alone_measures_its_baseline(tmp_path):
     assert "## Floors" in (tmp_path / "bench.md").read_text()
 
 
+def configured_variants() -> set[tuple[str, str]]:
+    """The (algorithm, variant) of bench.CONFIGURED whose engine is installed here."""
+    return {(config.algorithm, config.variant) for config in bench.CONFIGURED
+            if bench.missing_engine(TASKS.get(config.task).env_id) is None}
+
+
 def test_only_plans_the_sections_named():
-    measurements, _ = bench.plan(bench.parse_sections("train"), bench.QUICK_BUDGET)
+    measurements, skipped = bench.plan(bench.parse_sections("train"), bench.QUICK_BUDGET)
     assert {measurement.section for measurement in measurements} == {"train"}
-    assert len(measurements) == len(bench.train_ids())
+    # Each learner on nav2d, and each configured row where its engine is installed
+    # (else skipped, with the reason).
+    assert len(measurements) == len(bench.train_ids()) + len(configured_variants())
+    assert len(skipped) == len(bench.CONFIGURED) - len(configured_variants())
+
+
+@pytest.mark.skipif(not safety_gym.is_available(), reason="Safety-Gymnasium is not installed")
+def test_the_omnisafe_work_row_trains_point_goal_and_counts_its_larger_floor(quick_run):
+    _, rows, _, _, _ = quick_run
+    by_key = {(row["kind"], row["name"], row["variant"], row["metric"]): row for row in rows}
+    train = by_key["train", "sac-lag", "omnisafe-work", "env_steps_per_second"]
+    assert float(train["median"]) > 0 and float(train["ratio_to_baseline"]) > 0
+    omnisafe = float(by_key["floor", "sac-lag", "omnisafe-work", "floor_ms_at_peak"]["median"])
+    default = float(by_key["floor", "sac-lag", "default", "floor_ms_at_peak"]["median"])
+    # [256, 256] networks at batch 256 against [128, 128] / [64, 64]: several times the work.
+    assert omnisafe > 4 * default
 
 
 def test_every_learner_has_floor_rows_with_a_counted_floor(quick_run):
@@ -169,7 +191,7 @@ def test_every_learner_has_floor_rows_with_a_counted_floor(quick_run):
                 row["median"])
     batched = f"K={bench.QUICK_BUDGET.batch_members}"
     assert set(floors) == {(algorithm, "default") for algorithm in TINY} | {
-        (algorithm, batched) for algorithm in seed_batched_algorithms()}
+        (algorithm, batched) for algorithm in seed_batched_algorithms()} | configured_variants()
     for algorithm, metrics in floors.items():
         # The floor is below the measured time (elementwise work and Python are not in it).
         assert 0 < metrics["floor_ms_at_peak"] < metrics["update_ms"], algorithm
