@@ -120,7 +120,6 @@ Why the code is shaped so (K members, B states, S and S' samples, A action dims)
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -133,7 +132,7 @@ from scipy.optimize import minimize
 from torch import nn
 from torch.nn import functional as F
 
-from algos.common.buffers import DEFAULT_CAPACITY, Batch, ReplayBuffer
+from algos.common.buffers import DEFAULT_CAPACITY, ReplayBuffer
 from algos.common.ensemble import (
     BatchedLinear,
     BatchedMLP,
@@ -144,12 +143,12 @@ from algos.common.ensemble import (
     build_members,
 )
 from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
+from algos.common.members import LockstepMembers, Member, StackedBatch
 from algos.common.networks import (
     ActionScale,
     Activation,
     Linear,
     TwinQ,
-    gradient_steps_due,
     mlp,
     target_copy,
 )
@@ -160,7 +159,6 @@ from algos.common.sac_family import (
     MemberStreams,
     aggregate_twin,
     bellman_target,
-    lockstep_steps,
     member_streams,
     twin_critic_loss,
 )
@@ -1395,36 +1393,21 @@ class CVPOLearner:
 # ---------------------------------------------------------------------------
 
 
-@dataclass
-class _CVPOMember:
-    """What one member holds besides its networks: streams, replay, counters."""
-
-    rng: np.random.Generator
-    streams: MemberStreams
-    buffer: ReplayBuffer
-    env_steps: int = 0
-    episodes_done: int = 0
-    gradient_updates: int = 0
-    pending_updates: int = 0
-    finished: bool = False
-    final_actor: CholeskyGaussianActor | None = None
-    last_batch: Batch | None = None
-
-
-class CVPO:
+class CVPO(LockstepMembers):
     """K seeds of CVPO (SPEC 4.6) in lockstep: :class:`CVPOLearner` plus, per member,
-    acting, replay and the update schedule.
+    acting, replay and the update schedule (:class:`LockstepMembers`).
 
     Member k draws its streams from ``rngs[k]`` (:func:`member_streams`: the network
     seed, the action-noise, update-noise and replay-sampling streams), takes its
     warm-up actions from it, its action noise from its own generator, and samples
     its own :class:`ReplayBuffer` with its own stream; the update schedule
     (:func:`gradient_steps_due`) is counted per member. A finished member's slot
-    goes on computing on its last mini-batch with zero noise, its dual not solved
+    goes on computing on a mini-batch of zeros with zero noise, its dual not solved
     and its target-critic values zeros; all of it is discarded.
     """
 
     Config = CVPOConfig
+    policy_class = CholeskyActorPolicy
 
     def __init__(
         self,
@@ -1446,7 +1429,6 @@ class CVPO:
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = self.action_scale.act_dim
         self.q_cost_limit = q_cost_limit_for(config, task)
-        self.members = len(rngs)
         self.learner, streams = CVPOLearner.from_rngs(
             obs_dim=self.obs_dim,
             act_dim=self.act_dim,
@@ -1454,96 +1436,43 @@ class CVPO:
             q_cost_limit=self.q_cost_limit,
             rngs=rngs,
         )
-        self._members = [
-            _CVPOMember(
-                rng, member_stream, ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity)
-            )
-            for rng, member_stream in zip(rngs, streams)
+        self.member_states = [
+            Member(rng, stream, ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity))
+            for rng, stream in zip(rngs, streams)
         ]
+        self._batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
 
-    # -- the SeedBatchedAlgorithm protocol ---------------------------------------
+    # -- the SeedBatchedAlgorithm protocol (the rest: LockstepMembers) ---------------
 
-    def act(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
-        """Uniform during a member's warm-up (from its rng), else clip(a), a ~ pi(.|s) with its noise."""
-        units = np.zeros((self.members, self.act_dim))
-        warmup = self.config.warmup_steps
-        learning = [k for k in active if self._members[k].env_steps >= warmup]
-        for k in active:
-            if self._members[k].env_steps < warmup:
-                units[k] = self._members[k].rng.uniform(-1.0, 1.0, size=self.act_dim)
-        if learning:
-            # Each member's noise: randn((1, 1, A)) from its action generator.
-            noise = torch.zeros(self.members, 1, 1, self.act_dim)  # the others' rows: unused
-            for k in learning:
-                noise[k] = torch.randn(
-                    (1, 1, self.act_dim), generator=self._members[k].streams.act_generator
-                )
-            obs_tensor = torch.as_tensor(
-                np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
-            )
-            with torch.inference_mode():
-                mean, scale_tril = self.learner.actor(obs_tensor)  # (K, 1, A), (K, 1, A, A)
-                action = sample_actions(mean, scale_tril, noise)  # (K, 1, 1, A)
-            sampled = action[:, 0, 0].clamp(-1.0, 1.0).numpy()
-            for k in learning:
-                units[k] = sampled[k]
-        return np.stack([self.action_scale.to_env(unit) for unit in units])
+    def sample_units(self, obs: torch.Tensor, learning: list[int]) -> np.ndarray:
+        """(K, 1, obs_dim) -> (K, act_dim): clip(a), a ~ pi(.|s) with each member's noise."""
+        noise = self.action_noise(learning, (1, 1, self.act_dim))
+        with torch.inference_mode():
+            mean, scale_tril = self.learner.actor(obs)  # (K, 1, A), (K, 1, A, A)
+            action = sample_actions(mean, scale_tril, noise)  # (K, 1, 1, A)
+        return action[:, 0, 0].clamp(-1.0, 1.0).numpy()
 
-    def observe(
-        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
-    ) -> None:
-        """Store the transition (action in the unit box), count, schedule updates."""
-        state = self._members[member]
-        transition = self.action_scale.unit_transition(transition)
-        state.buffer.add(transition)
-        state.env_steps += 1
-        state.episodes_done += len(finished_episodes)
-        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
-
-    def update(self, active: list[int]) -> list[dict[str, float]]:
+    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
         """The updates due, for every active member at once; each member's mean diagnostics."""
         reports: list[dict[str, float]] = [{} for _ in range(self.members)]
         active = list(active)
-        pending = {k: self._members[k].pending_updates for k in active}
-        for k in active:
-            self._members[k].pending_updates = 0
-        steps = lockstep_steps(pending)
-        if steps == 0 or len(self._members[active[0]].buffer) < self.config.batch_size:
+        steps = self.take_due_steps(active)
+        if steps == 0 or not self.can_learn(active):
             return reports
         totals = torch.zeros(len(CVPO_DIAGNOSTICS), self.members, dtype=torch.float64)
         for _ in range(steps):
-            totals += self.learner.update_step(self._member_batch(active), active)
+            totals += self.learner.update_step(self._batch.draw(self.member_states, active), active)
             for k in active:
-                self._members[k].gradient_updates += 1
+                self.member_states[k].gradient_updates += 1
         means = (totals / steps).tolist()
         for k in active:
             reports[k] = {key: means[index][k] for index, key in enumerate(CVPO_DIAGNOSTICS)}
         return reports
 
     def finish(self, member: int) -> None:
-        state = self._members[member]
-        state.finished = True
-        state.final_actor = self.learner.actor.member_actor(member)
-
-    def policy(self, member: int) -> CholeskyActorPolicy:
-        final_actor = self._members[member].final_actor
-        if final_actor is None:
-            raise SuiteError(f"member {member} has not finished; it has no final policy yet")
-        return CholeskyActorPolicy(final_actor, self.action_scale)
-
-    def _member_batch(self, active: Sequence[int]) -> MemberBatch:
-        """An active member samples its own buffer with its own stream; another member's
-        slot gets its last batch again, or zeros if it never learned (discarded)."""
-        batches = []
-        for k, state in enumerate(self._members):
-            if k in active:
-                state.last_batch = state.buffer.sample(
-                    self.config.batch_size, state.streams.sample_rng
-                )
-            elif state.last_batch is None:
-                state.last_batch = _zero_batch(self.config.batch_size, self.obs_dim, self.act_dim)
-            batches.append(state.last_batch)
-        return MemberBatch.stack(batches)
+        """Member ``member`` is done: its final actor is copied out; its slot trains on zeros."""
+        super().finish(member)
+        self._batch.clear(member)
 
     # -- checkpoints -------------------------------------------------------------
 
@@ -1551,38 +1480,13 @@ class CVPO:
         """Everything needed to continue every member identically, as a deep copy.
 
         Holds only tensors, plain containers and numbers (``torch.load(...,
-        weights_only=True)`` reads it). A finished member's last mini-batch is
-        saved too, so that its (discarded) slot also computes on as before.
+        weights_only=True)`` reads it). A finished member's slot computes on
+        zeros, which need no saving.
         """
         learner = self.learner
-        members = []
-        for k, state in enumerate(self._members):
-            last_batch = state.last_batch
-            members.append(
-                {
-                    "buffer": state.buffer.state_dict(),
-                    "last_batch": (
-                        None
-                        if last_batch is None
-                        else {
-                            field.name: getattr(last_batch, field.name)
-                            for field in dataclasses.fields(last_batch)
-                        }
-                    ),
-                    "duals": {"eta": learner.eta[k], "lam": learner.lam[k]},
-                    "counters": {
-                        "env_steps": state.env_steps,
-                        "episodes_done": state.episodes_done,
-                        "gradient_updates": state.gradient_updates,
-                        "pending_updates": state.pending_updates,
-                        "finished": state.finished,
-                    },
-                    "final_actor": (
-                        None if state.final_actor is None else state.final_actor.state_dict()
-                    ),
-                    **state.streams.state(state.rng),
-                }
-            )
+        members = self.members_state()
+        for k, member in enumerate(members):
+            member["duals"] = {"eta": learner.eta[k], "lam": learner.lam[k]}
         return copy.deepcopy(
             {
                 "actor": learner.actor.state_dict(),
@@ -1601,10 +1505,7 @@ class CVPO:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
-        if len(state["members"]) != self.members:
-            raise SuiteError(
-                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
-            )
+        self.load_members_state(state["members"])
         learner = self.learner
         learner.actor.load_state_dict(state["actor"])
         learner.actor_target.load_state_dict(state["actor_target"])
@@ -1616,35 +1517,7 @@ class CVPO:
         learner.critic_optimizer.load_state_dict(state["critic_optimizer"])
         learner.alpha_mu = state["alpha_mu"].clone().to(torch.float64)
         learner.alpha_sigma = state["alpha_sigma"].clone().to(torch.float64)
-        for k, (member, saved) in enumerate(zip(self._members, state["members"])):
-            member.buffer.load_state_dict(saved["buffer"])
+        for k, saved in enumerate(state["members"]):
             learner.eta[k] = float(saved["duals"]["eta"])
             learner.lam[k] = float(saved["duals"]["lam"])
-            counters = saved["counters"]
-            member.env_steps = int(counters["env_steps"])
-            member.episodes_done = int(counters["episodes_done"])
-            member.gradient_updates = int(counters["gradient_updates"])
-            member.pending_updates = int(counters["pending_updates"])
-            member.finished = bool(counters["finished"])
-            member.last_batch = (
-                None if saved["last_batch"] is None else Batch(**saved["last_batch"])
-            )
-            member.final_actor = None
-            if saved["final_actor"] is not None:
-                member.final_actor = learner.actor.member_actor(0)
-                member.final_actor.load_state_dict(saved["final_actor"])
-            member.streams.load_state(saved, member.rng)
-
-
-def _zero_batch(batch_size: int, obs_dim: int, act_dim: int) -> Batch:
-    """A mini-batch of zeros, for the slot of a member that finished before it learned."""
-    zeros = torch.zeros(batch_size)
-    return Batch(
-        obs=torch.zeros(batch_size, obs_dim),
-        action=torch.zeros(batch_size, act_dim),
-        reward=zeros,
-        cost=zeros,
-        next_obs=torch.zeros(batch_size, obs_dim),
-        terminated=zeros,
-        truncated=zeros,
-    )
+        self._batch.clear()

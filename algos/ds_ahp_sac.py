@@ -81,7 +81,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -90,25 +90,21 @@ import torch
 
 from algos.common.ahp import ahp_weights
 from algos.common.lagrange import LagrangeMultiplier
+from algos.common.members import LockstepMembers, Member, mean_reports
 from algos.common.networks import (
     LOG_STD_MAX,
     LOG_STD_MIN,
     ActionScale,
-    SquashedGaussianActor,
     frozen_parameters,
-    gradient_steps_due,
 )
 from algos.common.sac_family import (
     TWIN_AGGREGATIONS,
-    DeterministicActorPolicy,
     MemberBatch,
-    MemberStreams,
     SACConfig,
     SACFamilyLearner,
     actor_loss,
     aggregate_twin,
     bellman_target,
-    lockstep_steps,
     member_streams,
     soft_critic_target,
     twin_critic_loss,
@@ -132,7 +128,7 @@ from algos.common.tiered_replay import (
     importance_weights,
 )
 from suite.errors import SuiteError
-from suite.types import EpisodeRecord, TaskSpec, Transition
+from suite.types import TaskSpec
 
 __all__ = ["DSAHPSAC", "SPEC_COMPARISON_MATRIX", "DSAHPSACConfig", "DSAHPSACLearner"]
 
@@ -607,26 +603,10 @@ _REPORT_ORDER = (
 )
 
 
-@dataclass
-class MemberState:
-    """What one member holds besides its slice of the networks: streams, replay,
-    multiplier (no-ds), counters."""
-
-    rng: np.random.Generator
-    streams: MemberStreams
-    replay: TieredReplay
-    multiplier: LagrangeMultiplier | None
-    env_steps: int = 0  # transitions observed
-    episodes_done: int = 0  # finished episodes observed
-    gradient_updates: int = 0  # gradient steps taken
-    pending_updates: int = 0  # gradient steps due at the next update()
-    finished: bool = False
-    final_actor: SquashedGaussianActor | None = field(default=None, repr=False)
-
-
-class DSAHPSAC:
+class DSAHPSAC(LockstepMembers):
     """K seeds of DS-AHP-SAC (SPEC 4.2, any variant) in lockstep: :class:`DSAHPSACLearner`
-    plus, per member, acting, tiered replay, safety weight and the update schedule.
+    plus, per member, acting, tiered replay, safety weight and the update schedule
+    (:class:`LockstepMembers`).
 
     Member k draws its streams from ``rngs[k]`` (:func:`member_streams`), its
     warm-up actions from it, its action noise from its own generator, and
@@ -662,7 +642,6 @@ class DSAHPSAC:
         self.action_scale = ActionScale.from_space(action_space)
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = self.action_scale.act_dim
-        self.members = len(rngs)
         self.ahp = ahp_weights(config.comparison_matrix, method=config.ahp_method)  # u1, CR
 
         streams = [member_streams(rng) for rng in rngs]
@@ -673,7 +652,7 @@ class DSAHPSAC:
             network_seeds=[stream.network_seed for stream in streams],
         )
         self.member_states = [
-            MemberState(
+            Member(
                 rng,
                 stream,
                 make_tiered_replay(config, self.obs_dim, self.act_dim, self.ahp.weights),
@@ -684,7 +663,7 @@ class DSAHPSAC:
 
         # One stacked mini-batch, noise and importance weights, reused every step:
         # member k's rows are written into slot k (the numpy views share the memory).
-        members, batch = self.members, config.batch_size
+        members, batch = len(rngs), config.batch_size
         shapes = {
             "obs": (members, batch, self.obs_dim),
             "action": (members, batch, self.act_dim),
@@ -741,94 +720,17 @@ class DSAHPSAC:
             return multiplier.value
         return self.curriculum_lam(self.progress(member))
 
-    # -- the SeedBatchedAlgorithm protocol ---------------------------------------------
-
-    def act(self, obs: np.ndarray, active: Sequence[int]) -> np.ndarray:
-        """(K, obs_dim) -> (K, act_dim) env actions: uniform during a member's warm-up
-        (from its rng), else pi(.|s) with its action-noise generator; zeros for the others."""
-        actions = np.zeros((self.members, self.act_dim), dtype=np.float32)
-        learning = []
-        for k in active:
-            state = self.member_states[k]
-            if state.env_steps < self.config.warmup_steps:
-                unit = state.rng.uniform(-1.0, 1.0, size=self.act_dim)
-                actions[k] = self.action_scale.to_env(unit)
-            else:
-                learning.append(k)
-        if learning:
-            obs = np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
-            noise = torch.zeros(self.members, 1, self.act_dim)  # (K, 1, act_dim); others' unused
-            for k in learning:
-                torch.randn(
-                    (1, self.act_dim),
-                    generator=self.member_states[k].streams.act_generator,
-                    out=noise[k],
-                )
-            with torch.inference_mode():
-                mean, log_std = self.learner.actor(torch.from_numpy(obs))  # (K, 1, act_dim)
-                units = torch.tanh(mean + log_std.exp() * noise).numpy()
-            for k in learning:
-                actions[k] = self.action_scale.to_env(units[k, 0])
-        return actions
-
-    def observe(
-        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
-    ) -> None:
-        """Store the transition in the member's tier (action in the unit box), step its
-        multiplier (no-ds, ``multiplier_cost="episode"``: each finished episode's cost
-        rate), schedule its updates."""
-        state = self.member_states[member]
-        state.replay.add(self.action_scale.unit_transition(transition))
-        state.env_steps += 1
-        state.episodes_done += len(finished_episodes)
-        if state.multiplier is not None and self.config.multiplier_cost == "episode":
-            for record in finished_episodes:
-                state.multiplier.update(record.episode_cost / max(record.length, 1))
-        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
+    # -- the SeedBatchedAlgorithm protocol (the rest: LockstepMembers) ---------------
 
     def update(self, active: Sequence[int]) -> list[dict[str, float]]:
         """The gradient steps due, for every active member at once: each member's mean
         diagnostics over them, {} for the others or when none was due."""
-        results: list[dict[str, float]] = [{} for _ in range(self.members)]
-        pending = {k: self.member_states[k].pending_updates for k in active}
-        for k in active:
-            self.member_states[k].pending_updates = 0
-        steps = lockstep_steps(pending)
-        members = [k for k in active if len(self.member_states[k].replay) >= self.config.batch_size]
-        if steps == 0 or not members:
-            return results
-        if len(members) != len(active):  # cannot happen with tier_capacity >= batch_size
-            raise SuiteError(
-                f"seed-batched members fell out of lockstep: of members {list(active)} only "
-                f"{members} hold a batch; all must learn together"
-            )
-        totals: dict[int, dict[str, float]] = {k: {} for k in members}
-        for _ in range(steps):
-            for k, diagnostics in self._gradient_step(members).items():
-                for key, value in diagnostics.items():
-                    totals[k][key] = totals[k].get(key, 0.0) + value
-        for k in members:
-            results[k] = {key: value / steps for key, value in totals[k].items()}
-        return results
-
-    def finish(self, member: int) -> None:
-        """Member ``member``'s training is over: its actor now is its final policy."""
-        state = self.member_states[member]
-        if state.finished:
-            return
-        state.finished = True
-        actor = self.learner.actor.member_actor(member)
-        actor.requires_grad_(False)
-        state.final_actor = actor
-
-    def policy(self, member: int) -> DeterministicActorPolicy:
-        """A finished member's final policy: tanh of its actor's mean, scaled to the box."""
-        actor = self.member_states[member].final_actor
-        if actor is None:
-            raise SuiteError(
-                f"member {member} has not finished; finish it before asking its policy"
-            )
-        return DeterministicActorPolicy(actor, self.action_scale)
+        active = list(active)
+        steps = self.take_due_steps(active)
+        # can_learn: tier_capacity >= batch_size keeps the members' replays in step.
+        if steps == 0 or not self.can_learn(active):
+            return [{} for _ in range(self.members)]
+        return mean_reports(self.members, active, (self._gradient_step(active) for _ in range(steps)))
 
     # -- learning ----------------------------------------------------------------
 
@@ -896,32 +798,10 @@ class DSAHPSAC:
         per member its replay, counters, streams, multiplier and final actor;
         also the stacked batch and noise, which finished members' slots reuse.
         """
-        learner = self.learner
-        members = []
-        for state in self.member_states:
-            members.append(
-                {
-                    "replay": state.replay.state_dict(),
-                    "counters": {
-                        "env_steps": state.env_steps,
-                        "episodes_done": state.episodes_done,
-                        "gradient_updates": state.gradient_updates,
-                        "pending_updates": state.pending_updates,
-                        "finished": state.finished,
-                    },
-                    **state.streams.state(state.rng),
-                    "multiplier": (
-                        None if state.multiplier is None else state.multiplier.state_dict()
-                    ),
-                    "final_actor": (
-                        None if state.final_actor is None else state.final_actor.state_dict()
-                    ),
-                }
-            )
         return copy.deepcopy(
             {
-                "members": members,
-                **learner.networks_state(),
+                "members": self.members_state(),
+                **self.learner.networks_state(),
                 "batch": dict(self._batch_tensors),
                 "next_noise": self.next_noise,
                 "noise": self.noise,
@@ -931,12 +811,8 @@ class DSAHPSAC:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a state from :meth:`state_dict` (same spaces, config and member count)."""
-        if len(state["members"]) != self.members:
-            raise SuiteError(
-                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
-            )
-        learner = self.learner
-        learner.load_networks_state(state)
+        self.load_members_state(state["members"])
+        self.learner.load_networks_state(state)
         with torch.no_grad():
             for name, tensor in self._batch_tensors.items():
                 tensor.copy_(state["batch"][name])
@@ -944,20 +820,3 @@ class DSAHPSAC:
             self.noise.copy_(state["noise"])
             if self.batch_weights is not None:
                 self.batch_weights.copy_(state["weights"])
-        for k, (member, saved) in enumerate(zip(self.member_states, state["members"])):
-            member.replay.load_state_dict(saved["replay"])
-            counters = saved["counters"]
-            member.env_steps = int(counters["env_steps"])
-            member.episodes_done = int(counters["episodes_done"])
-            member.gradient_updates = int(counters["gradient_updates"])
-            member.pending_updates = int(counters["pending_updates"])
-            member.finished = bool(counters["finished"])
-            member.streams.load_state(saved, member.rng)
-            if member.multiplier is not None:
-                member.multiplier.load_state_dict(saved["multiplier"])
-            member.final_actor = None
-            if saved["final_actor"] is not None:
-                actor = learner.actor.member_actor(k)  # the layout; its weights are loaded next
-                actor.load_state_dict(saved["final_actor"])
-                actor.requires_grad_(False)
-                member.final_actor = actor

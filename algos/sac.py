@@ -26,33 +26,25 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from algos.common.buffers import Batch, ReplayBuffer
-from algos.common.networks import (
-    ActionScale,
-    SquashedGaussianActor,
-    frozen_parameters,
-    gradient_steps_due,
-)
+from algos.common.buffers import ReplayBuffer
+from algos.common.members import LockstepMembers, Member, StackedBatch, mean_reports
+from algos.common.networks import ActionScale, frozen_parameters
 from algos.common.sac_family import (
-    DeterministicActorPolicy,
     MemberBatch,
-    MemberStreams,
     SACConfig,
     SACFamilyLearner,
     actor_loss,
-    lockstep_steps,
     soft_critic_target,
     twin_critic_loss,
 )
 from suite.errors import SuiteError
-from suite.types import EpisodeRecord, TaskSpec, Transition
+from suite.types import TaskSpec
 
 __all__ = ["SAC", "SACConfig", "SACLearner"]
 
@@ -144,24 +136,9 @@ class SACLearner(SACFamilyLearner):
 SAC_DIAGNOSTICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "alpha_loss")
 
 
-@dataclass
-class _SACMember:
-    """What one member holds besides its networks: streams, replay, counters."""
-
-    rng: np.random.Generator
-    streams: MemberStreams
-    buffer: ReplayBuffer
-    env_steps: int = 0
-    episodes_done: int = 0
-    pending_updates: int = 0
-    finished: bool = False
-    final_actor: SquashedGaussianActor | None = None
-    last_batch: Batch | None = None
-
-
-class SAC:
+class SAC(LockstepMembers):
     """K seeds of SAC (SPEC 4.1) in lockstep: :class:`SACLearner` plus, per member,
-    acting, replay and the update schedule.
+    acting, replay and the update schedule (:class:`LockstepMembers`).
 
     Member k draws its streams from ``rngs[k]`` (:func:`member_streams`), takes its
     warm-up actions from it, its action noise from its own generator, and samples
@@ -182,160 +159,60 @@ class SAC:
     ) -> None:
         if not isinstance(observation_space, gym.spaces.Box):
             raise SuiteError(f"SAC needs a Box observation space, got {observation_space!r}")
+        rngs = list(rngs)
+        if not rngs:
+            raise SuiteError("SAC needs at least one member (one rng per member)")
         self.config = config
         self.task = task
         self.action_scale = ActionScale.from_space(action_space)
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = self.action_scale.act_dim
-        rngs = list(rngs)
         self.learner, streams = SACLearner.from_rngs(
             obs_dim=self.obs_dim, act_dim=self.act_dim, config=config, rngs=rngs
         )
-        self.members = len(rngs)
-        self._members = [
-            _SACMember(rng, member_streams, self._new_buffer())
-            for rng, member_streams in zip(rngs, streams)
+        self.member_states = [
+            Member(rng, stream, ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity))
+            for rng, stream in zip(rngs, streams)
         ]
+        self._batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
 
-    def _new_buffer(self) -> ReplayBuffer:
-        return ReplayBuffer(self.obs_dim, self.act_dim, self.config.buffer_capacity)
-
-    # -- the SeedBatchedAlgorithm protocol ---------------------------------------
-
-    def act(self, obs: np.ndarray, active: list[int]) -> np.ndarray:
-        """Uniform during a member's warm-up (from its rng), else pi(.|s) with its noise."""
-        units = np.zeros((self.members, self.act_dim))
-        learning = [k for k in active if self._members[k].env_steps >= self.config.warmup_steps]
-        for k in active:
-            if self._members[k].env_steps < self.config.warmup_steps:
-                units[k] = self._members[k].rng.uniform(-1.0, 1.0, size=self.act_dim)
-        if learning:
-            # Each member's noise: randn((1, act_dim)) from its action generator.
-            noise = torch.zeros(self.members, 1, self.act_dim)  # the others' rows: unused
-            for k in learning:
-                noise[k] = torch.randn(
-                    (1, self.act_dim), generator=self._members[k].streams.act_generator
-                )
-            obs_tensor = torch.as_tensor(
-                np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
-            )
-            with torch.inference_mode():
-                action, _ = self.learner.actor.sample_with_noise(obs_tensor, noise)
-            sampled = action[:, 0].numpy()
-            for k in learning:
-                units[k] = sampled[k]
-        return np.stack([self.action_scale.to_env(unit) for unit in units])
-
-    def observe(
-        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
-    ) -> None:
-        """Store the transition (action in the unit box), count, schedule updates."""
-        state = self._members[member]
-        transition = self.action_scale.unit_transition(transition)
-        state.buffer.add(transition)
-        state.env_steps += 1
-        state.episodes_done += len(finished_episodes)
-        state.pending_updates += gradient_steps_due(state.env_steps, self.config)
-
-    def update(self, active: list[int]) -> list[dict[str, float]]:
-        """The gradient steps due, for every active member at once."""
-        reports: list[dict[str, float]] = [{} for _ in range(self.members)]
-        pending = {k: self._members[k].pending_updates for k in active}
-        for k in active:
-            self._members[k].pending_updates = 0
-        steps = lockstep_steps(pending)
-        if steps == 0 or len(self._members[active[0]].buffer) < self.config.batch_size:
-            return reports
-        totals: dict[int, dict[str, float]] = {k: {} for k in active}
-        for _ in range(steps):
-            diagnostics = self.learner.gradient_step(self._member_batch())
-            values = {key: diagnostics[key].tolist() for key in SAC_DIAGNOSTICS if key in diagnostics}
-            for k in active:
-                for key, per_member in values.items():
-                    totals[k][key] = totals[k].get(key, 0.0) + per_member[k]
-        for k in active:
-            reports[k] = {key: value / steps for key, value in totals[k].items()}
-        return reports
+    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
+        """The gradient steps due, for every active member at once; per member the mean of
+        its steps' diagnostics, or {} where none was taken."""
+        active = list(active)
+        steps = self.take_due_steps(active)
+        if steps == 0 or not self.can_learn(active):
+            return [{} for _ in range(self.members)]
+        return mean_reports(self.members, active, (self._gradient_step(active) for _ in range(steps)))
 
     def finish(self, member: int) -> None:
-        state = self._members[member]
-        state.finished = True
-        state.final_actor = self.learner.actor.member_actor(member)
+        """Member ``member`` is done: its final actor is copied out; its slot trains on zeros."""
+        super().finish(member)
+        self._batch.clear(member)
 
-    def policy(self, member: int) -> DeterministicActorPolicy:
-        final_actor = self._members[member].final_actor
-        if final_actor is None:
-            raise SuiteError(f"member {member} has not finished; it has no final policy yet")
-        return DeterministicActorPolicy(final_actor, self.action_scale)
-
-    def _member_batch(self) -> MemberBatch:
-        """One mini-batch per member: an unfinished member samples its own buffer with its own
-        stream; a finished member's slot gets its last batch again, or, if it
-        never learned, one drawn from its buffer without touching its streams (discarded)."""
-        batches = []
-        for state in self._members:
-            if not state.finished:
-                state.last_batch = state.buffer.sample(
-                    self.config.batch_size, state.streams.sample_rng
-                )
-            elif state.last_batch is None:
-                state.last_batch = state.buffer.sample(
-                    self.config.batch_size, np.random.default_rng(0)
-                )
-            batches.append(state.last_batch)
-        return MemberBatch.stack(batches)
+    def _gradient_step(self, active: list[int]) -> dict[int, dict[str, float]]:
+        diagnostics = self.learner.gradient_step(self._batch.draw(self.member_states, active))
+        keys = [key for key in SAC_DIAGNOSTICS if key in diagnostics]
+        values = torch.stack([diagnostics[key] for key in keys]).tolist()  # one host copy
+        for k in active:
+            self.member_states[k].gradient_updates += 1
+        return {k: {key: row[k] for key, row in zip(keys, values)} for k in active}
 
     # -- checkpoints -------------------------------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue every member identically, as a deep copy.
 
-        A finished member's slot goes on computing on a repeated batch after it
-        finishes; that batch is not saved (its results are discarded either way).
+        Holds only tensors, plain containers and numbers (``torch.load(...,
+        weights_only=True)`` reads it). A finished member's slot computes on
+        zeros, which need no saving.
         """
-        learner = self.learner
-        members = []
-        for state in self._members:
-            members.append(
-                {
-                    "buffer": state.buffer.state_dict(),
-                    "counters": {
-                        "env_steps": state.env_steps,
-                        "episodes_done": state.episodes_done,
-                        "pending_updates": state.pending_updates,
-                        "finished": state.finished,
-                    },
-                    "final_actor": (
-                        None if state.final_actor is None else state.final_actor.state_dict()
-                    ),
-                    **state.streams.state(state.rng),
-                }
-            )
         return copy.deepcopy(
-            {
-                **learner.networks_state(),
-                "members": members,
-            }
+            {**self.learner.networks_state(), "members": self.members_state()}
         )
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
-        if len(state["members"]) != self.members:
-            raise SuiteError(
-                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
-            )
-        learner = self.learner
-        learner.load_networks_state(state)
-        for member, saved in zip(self._members, state["members"]):
-            member.buffer.load_state_dict(saved["buffer"])
-            counters = saved["counters"]
-            member.env_steps = int(counters["env_steps"])
-            member.episodes_done = int(counters["episodes_done"])
-            member.pending_updates = int(counters["pending_updates"])
-            member.finished = bool(counters["finished"])
-            member.last_batch = None
-            member.final_actor = None
-            if saved["final_actor"] is not None:
-                member.final_actor = self.learner.actor.member_actor(0)
-                member.final_actor.load_state_dict(saved["final_actor"])
-            member.streams.load_state(saved, member.rng)
+        self.load_members_state(state["members"])
+        self.learner.load_networks_state(state)
+        self._batch.clear()

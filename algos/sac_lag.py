@@ -88,28 +88,30 @@ import torch
 
 from algos.common.buffers import ReplayBuffer
 from algos.common.lagrange import LagrangeMultiplier
+from algos.common.members import (
+    LockstepMembers,
+    Member,
+    StackedBatch,
+    mean_reports,
+    step_multiplier,
+)
 from algos.common.networks import (
     ActionScale,
-    SquashedGaussianActor,
     frozen_parameters,
-    gradient_steps_due,
 )
 from algos.common.sac_family import (
     TWIN_AGGREGATIONS,
-    DeterministicActorPolicy,
     MemberBatch,
-    MemberStreams,
     SACConfig,
     SACFamilyLearner,
     actor_loss,
     aggregate_twin,
     bellman_target,
-    lockstep_steps,
     soft_critic_target,
     twin_critic_loss,
 )
 from suite.errors import SuiteError
-from suite.types import EpisodeRecord, TaskSpec, Transition
+from suite.types import TaskSpec
 
 __all__ = [
     "SACLagrangian",
@@ -261,11 +263,6 @@ def lagrangian_actor_loss(
     """
     cost_value = aggregate_twin(cost_q1, cost_q2, aggregation).mean(dim=-1)  # (...)
     return actor_loss(log_prob, torch.minimum(q1, q2), alpha) + lam * cost_value
-
-
-def episode_cost_rate(record: EpisodeRecord) -> float:
-    """(4.3g)'s J_c for one finished episode: its cost per step (cost / length), as the limit."""
-    return record.episode_cost / max(record.length, 1)
 
 
 # ---------------------------------------------------------------------------
@@ -452,36 +449,10 @@ DIAGNOSTICS = (
     "average_cost",
     "alpha_loss",
 )
-# The fields of a stacked mini-batch, as ReplayBuffer names its arrays (float32; bool).
-_FLOAT_FIELDS = ("obs", "action", "reward", "cost", "next_obs")
-_FLAG_FIELDS = ("terminated", "truncated")
-
-
-@dataclass
-class _SACLagrangianMember:
-    """What one member holds besides its networks: streams, replay, multiplier, counters."""
-
-    rng: np.random.Generator
-    streams: MemberStreams
-    buffer: ReplayBuffer
-    multiplier: LagrangeMultiplier
-    env_steps: int = 0
-    episodes_done: int = 0
-    gradient_updates: int = 0
-    pending_updates: int = 0
-    average_cost: float | None = None  # the last J_c given to the multiplier (4.3g)
-    finished: bool = False
-    final_actor: SquashedGaussianActor | None = None
-
-    def step_multiplier(self, average_cost: float) -> None:
-        self.average_cost = float(average_cost)
-        self.multiplier.update(self.average_cost)
-
-
-class SACLagrangian:
+class SACLagrangian(LockstepMembers):
     """K seeds of SAC-Lagrangian (SPEC 4.3, either form by ``config.critic``, any variant)
     in lockstep: :class:`SACLagrangianLearner` plus, per member, acting, replay, the
-    multiplier and the update schedule.
+    multiplier and the update schedule (:class:`LockstepMembers`).
 
     Member k draws its streams from ``rngs[k]`` (:func:`member_streams`), takes its
     warm-up actions from it, its action noise from its own generator, and samples
@@ -518,14 +489,13 @@ class SACLagrangian:
         self.action_scale = ActionScale.from_space(action_space)
         self.obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = self.action_scale.act_dim
-        self.members = len(rngs)
         self.learner, streams = SACLagrangianLearner.from_rngs(
             obs_dim=self.obs_dim, act_dim=self.act_dim, config=config, rngs=rngs
         )
-        self._members = [
-            _SACLagrangianMember(
+        self.member_states = [
+            Member(
                 rng,
-                member_streams,
+                stream,
                 ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity),
                 LagrangeMultiplier(
                     cost_limit=task.cost_limit,
@@ -535,24 +505,9 @@ class SACLagrangian:
                     upper=config.multiplier_max,
                 ),
             )
-            for rng, member_streams in zip(rngs, streams)
+            for rng, stream in zip(rngs, streams)
         ]
-
-        # One stacked mini-batch, reused every step: member k's rows are slot k of
-        # each array, and the tensors share the arrays' memory.
-        members, batch = self.members, config.batch_size
-        self._batch_arrays = {
-            "obs": np.zeros((members, batch, self.obs_dim), dtype=np.float32),
-            "action": np.zeros((members, batch, self.act_dim), dtype=np.float32),
-            "reward": np.zeros((members, batch), dtype=np.float32),
-            "cost": np.zeros((members, batch), dtype=np.float32),
-            "next_obs": np.zeros((members, batch, self.obs_dim), dtype=np.float32),
-            "terminated": np.zeros((members, batch), dtype=np.float32),
-            "truncated": np.zeros((members, batch), dtype=np.float32),
-        }
-        self._batch = MemberBatch(
-            **{name: torch.from_numpy(array) for name, array in self._batch_arrays.items()}
-        )
+        self._batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
 
     @property
     def separate_cost_critic(self) -> bool:
@@ -560,116 +515,31 @@ class SACLagrangian:
 
     def lam(self, member: int) -> float:
         """Member ``member``'s Lagrange multiplier now."""
-        return self._members[member].multiplier.value
+        return self.member_states[member].multiplier.value
 
-    # -- the SeedBatchedAlgorithm protocol ---------------------------------------
-
-    def act(self, obs: np.ndarray, active: Sequence[int]) -> np.ndarray:
-        """(K, obs_dim) -> (K, act_dim): uniform during a member's warm-up (from its rng),
-        else pi(.|s) with its own action noise; the rows of inactive members are zeros."""
-        units = np.zeros((self.members, self.act_dim), dtype=np.float32)
-        warmup = self.config.warmup_steps
-        learning = []
-        for k in active:
-            member = self._members[k]
-            if member.env_steps < warmup:
-                # float64 draws, rounded to float32 as to_env would.
-                units[k] = member.rng.uniform(-1.0, 1.0, size=self.act_dim)
-            else:
-                learning.append(k)
-        if learning:
-            # Each member's noise: randn((1, act_dim)) from its action generator; the
-            # other rows' noise is zero and unused.
-            noise = torch.zeros(self.members, 1, self.act_dim)
-            for k in learning:
-                noise[k] = torch.randn(
-                    (1, self.act_dim), generator=self._members[k].streams.act_generator
-                )
-            obs_tensor = torch.as_tensor(
-                np.asarray(obs, dtype=np.float32).reshape(self.members, 1, self.obs_dim)
-            )
-            with torch.inference_mode():
-                mean, log_std = self.learner.actor(obs_tensor)  # (K, 1, act_dim) each
-                # The sampled action without its log-prob, which acting does not need.
-                sampled = torch.tanh(mean + log_std.exp() * noise)[:, 0].numpy()
-            units[learning] = sampled[learning]
-        return self.action_scale.to_env(units)
-
-    def observe(
-        self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
-    ) -> None:
-        """Store the transition (action in the unit box), count, step the member's multiplier
-        on each finished episode's cost rate (warm-up episodes included), schedule updates."""
-        state = self._members[member]
-        transition = self.action_scale.unit_transition(transition)
-        state.buffer.add(transition)
-        state.env_steps += 1
-        state.episodes_done += len(finished_episodes)
-        config = self.config
-        if config.multiplier_cost == "episode":
-            for record in finished_episodes:
-                state.step_multiplier(episode_cost_rate(record))
-        state.pending_updates += gradient_steps_due(state.env_steps, config)
+    # -- the SeedBatchedAlgorithm protocol (the rest: LockstepMembers) ---------------
 
     def update(self, active: Sequence[int]) -> list[dict[str, float]]:
         """The gradient steps due, for every active member at once; per member the mean of
         its steps' diagnostics, or {} where none was taken."""
-        reports: list[dict[str, float]] = [{} for _ in range(self.members)]
         active = list(active)
-        if not active:
-            return reports
-        pending = {k: self._members[k].pending_updates for k in active}
-        for k in active:
-            self._members[k].pending_updates = 0
-        steps = lockstep_steps(pending)
-        if steps == 0 or len(self._members[active[0]].buffer) < self.config.batch_size:
-            return reports
-        totals: list[dict[str, float]] = [{} for _ in range(self.members)]
-        for _ in range(steps):
-            for k, values in self._gradient_step(active).items():
-                member_totals = totals[k]
-                for key, value in values.items():
-                    member_totals[key] = member_totals.get(key, 0.0) + value
-        for k in active:
-            reports[k] = {key: value / steps for key, value in totals[k].items()}
-        return reports
+        steps = self.take_due_steps(active)
+        if steps == 0 or not self.can_learn(active):
+            return [{} for _ in range(self.members)]
+        return mean_reports(self.members, active, (self._gradient_step(active) for _ in range(steps)))
 
     def finish(self, member: int) -> None:
-        """Member ``member`` is done: copy out its final actor; its slot trains on zeros."""
-        state = self._members[member]
-        state.finished = True
-        state.final_actor = self.learner.actor.member_actor(member)
-        for array in self._batch_arrays.values():
-            array[member] = 0.0
-
-    def policy(self, member: int) -> DeterministicActorPolicy:
-        """A finished member's final policy: tanh of its actor's mean, deterministic."""
-        final_actor = self._members[member].final_actor
-        if final_actor is None:
-            raise SuiteError(f"member {member} has not finished; it has no final policy yet")
-        return DeterministicActorPolicy(final_actor, self.action_scale)
+        """Member ``member`` is done: its final actor is copied out; its slot trains on zeros."""
+        super().finish(member)
+        self._batch.clear(member)
 
     # -- learning ----------------------------------------------------------------
-
-    def _sample_batch(self, active: Sequence[int]) -> MemberBatch:
-        """Member k's mini-batch into slot k, drawn from its replay with its sampling stream."""
-        arrays, batch_size = self._batch_arrays, self.config.batch_size
-        for k in active:
-            state = self._members[k]
-            indices = state.buffer.sample_indices(batch_size, state.streams.sample_rng)
-            for name in _FLOAT_FIELDS:  # gathered straight into slot k (indices are in range)
-                np.take(
-                    getattr(state.buffer, name), indices, axis=0, out=arrays[name][k], mode="clip"
-                )
-            for name in _FLAG_FIELDS:  # bool flags as the 0/1 float32 masks of Batch
-                arrays[name][k] = getattr(state.buffer, name)[indices]
-        return self._batch
 
     def _gradient_step(self, active: Sequence[int]) -> dict[int, dict[str, float]]:
         """One gradient step of every member; the diagnostics of the active ones."""
         config = self.config
-        batch = self._sample_batch(active)
-        lam_values = [state.multiplier.value for state in self._members]  # fixed for this step
+        batch = self._batch.draw(self.member_states, active)
+        lam_values = [state.multiplier.value for state in self.member_states]  # fixed this step
         diagnostics = self.learner.gradient_step(
             batch, torch.tensor(lam_values, dtype=torch.float32)
         )
@@ -678,10 +548,10 @@ class SACLagrangian:
         if config.multiplier_cost == "batch":
             batch_costs = batch.cost.mean(dim=-1).tolist()  # (K,) each member's mean cost
             for k in active:
-                self._members[k].step_multiplier(batch_costs[k])
+                step_multiplier(self.member_states[k], batch_costs[k])
         reports: dict[int, dict[str, float]] = {}
         for k in active:
-            state = self._members[k]
+            state = self.member_states[k]
             state.gradient_updates += 1
             per_member = {key: row[k] for key, row in zip(keys, values)}
             report = {"lam": float(lam_values[k])}
@@ -702,63 +572,21 @@ class SACLagrangian:
         ``torch.save`` / ``torch.load(..., weights_only=True)``. A finished
         member's slot computes on zeros, which need no saving.
         """
-        learner = self.learner
-        members = []
-        for state in self._members:
-            members.append(
-                {
-                    "buffer": state.buffer.state_dict(),
-                    "multiplier": state.multiplier.state_dict(),
-                    "counters": {
-                        "env_steps": state.env_steps,
-                        "episodes_done": state.episodes_done,
-                        "gradient_updates": state.gradient_updates,
-                        "pending_updates": state.pending_updates,
-                        "average_cost": state.average_cost,
-                        "finished": state.finished,
-                    },
-                    "final_actor": (
-                        None if state.final_actor is None else state.final_actor.state_dict()
-                    ),
-                    **state.streams.state(state.rng),
-                }
-            )
         return copy.deepcopy(
             {
                 "critic_mode": self.config.critic,
-                **learner.networks_state(),
-                "members": members,
+                **self.learner.networks_state(),
+                "members": self.members_state(),
             }
         )
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
-        if len(state["members"]) != self.members:
-            raise SuiteError(
-                f"a checkpoint of {len(state['members'])} members cannot restore {self.members}"
-            )
         if state["critic_mode"] != self.config.critic:
             raise SuiteError(
                 f"a checkpoint of the {state['critic_mode']!r} critic cannot restore "
                 f"a {self.config.critic!r} one"
             )
-        learner = self.learner
-        learner.load_networks_state(state)
-        for arrays in self._batch_arrays.values():
-            arrays[...] = 0.0
-        for k, (member, saved) in enumerate(zip(self._members, state["members"])):
-            member.buffer.load_state_dict(saved["buffer"])
-            member.multiplier.load_state_dict(saved["multiplier"])
-            counters = saved["counters"]
-            member.env_steps = int(counters["env_steps"])
-            member.episodes_done = int(counters["episodes_done"])
-            member.gradient_updates = int(counters["gradient_updates"])
-            member.pending_updates = int(counters["pending_updates"])
-            average_cost = counters["average_cost"]
-            member.average_cost = None if average_cost is None else float(average_cost)
-            member.finished = bool(counters["finished"])
-            member.final_actor = None
-            if saved["final_actor"] is not None:
-                member.final_actor = learner.actor.member_actor(k)
-                member.final_actor.load_state_dict(saved["final_actor"])
-            member.streams.load_state(saved, member.rng)
+        self.load_members_state(state["members"])
+        self.learner.load_networks_state(state)
+        self._batch.clear()

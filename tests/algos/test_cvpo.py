@@ -799,14 +799,14 @@ def _nav2d_run(env_id: str, seeds=(0,), episodes: int = 2):
 @pytest.mark.parametrize("env_id", ["SafeNav2D-v0", "SafeNav2DHard-v0"])
 def test_smoke_on_safenav2d(env_id):
     agent, (result,) = _nav2d_run(env_id)
-    assert agent._members[0].gradient_updates == (160 - 60) // 2 + 1  # steps 60, 62, ..., 160
+    assert agent.member_states[0].gradient_updates == (160 - 60) // 2 + 1  # steps 60, 62, ..., 160
     last = result.diagnostics[-1]
     assert last.keys() == DIAGNOSTIC_KEYS
     for diagnostics in result.diagnostics:
         assert all(math.isfinite(value) for value in diagnostics.values())
     assert 0.0 <= last["lam"] <= 5.0 and last["eta"] > 0.0
     assert last["q_cost_limit"] == pytest.approx(28.5288, abs=1e-4)
-    buffer = agent._members[0].buffer
+    buffer = agent.member_states[0].replay
     assert np.all(np.abs(buffer.action[: len(buffer)]) <= 1.0)
 
 
@@ -822,7 +822,7 @@ def test_update_is_empty_before_warmup_and_not_repeated():
     )
     assert agent.update([0])[0].keys() == DIAGNOSTIC_KEYS
     assert agent.update([0]) == [{}]
-    assert agent._members[0].gradient_updates == 1
+    assert agent.member_states[0].gradient_updates == 1
 
 
 class _WideBanditEnv(gym.Env):
@@ -852,7 +852,7 @@ def test_actions_are_clipped_and_scaled_to_the_action_space():
     train_lockstep([env], agent, episodes=80, seeds=[0])
     actions = np.array(env.actions)
     assert np.all(actions >= env.action_space.low) and np.all(actions <= env.action_space.high)
-    buffer = agent._members[0].buffer
+    buffer = agent.member_states[0].replay
     stored = buffer.action[: len(buffer)]
     assert np.all(np.abs(stored) <= 1.0)
     np.testing.assert_allclose(agent.action_scale.to_env(stored), actions, atol=1e-5)
@@ -886,12 +886,12 @@ def _filled(seeds, config: CVPOConfig, data_seeds=None, transitions: int = 200) 
     )
     for k, data_seed in enumerate(seeds if data_seeds is None else data_seeds):
         for transition in _transitions(data_seed, transitions):
-            agent._members[k].buffer.add(transition)
+            agent.member_states[k].replay.add(transition)
     return agent
 
 
 def _update(agent: CVPO, active) -> torch.Tensor:
-    return agent.learner.update_step(agent._member_batch(active), active)
+    return agent.learner.update_step(agent._batch.draw(agent.member_states, active), active)
 
 
 def _random_length_run(seeds, episodes: int = 6, **overrides):
@@ -923,8 +923,8 @@ def test_a_member_starts_from_its_own_seed_alone():
                 getattr(alone.learner, name).member_twin_q(0),
             )
         _assert_states_equal(
-            pair._members[k].streams.state(pair._members[k].rng),
-            alone._members[0].streams.state(alone._members[0].rng),
+            pair.member_states[k].streams.state(pair.member_states[k].rng),
+            alone.member_states[0].streams.state(alone.member_states[0].rng),
         )
 
 
@@ -1145,6 +1145,6 @@ def test_refusals():
     one = CVPO(**spaces, task=TASK, config=CVPOConfig(**SMALL), rngs=[np.random.default_rng(0)])
     with pytest.raises(SuiteError, match="members"):
         one.load_state_dict(two.state_dict())
-    two._members[0].pending_updates = 1
+    two.member_states[0].pending_updates = 1
     with pytest.raises(SuiteError, match="lockstep"):
         two.update([0, 1])

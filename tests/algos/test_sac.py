@@ -89,7 +89,7 @@ def _mean_q(sac: SAC, obs: np.ndarray, member: int = 0, samples: int = 64) -> tu
 def _new_budget(sac: SAC) -> None:
     """The lockstep loop finishes a member at the end of its budget; training it again
     (a second budget on a fresh env) needs it unfinished."""
-    for member in sac._members:
+    for member in sac.member_states:
         member.finished = False
 
 
@@ -403,7 +403,7 @@ def test_actions_are_scaled_to_the_action_space():
     actions = np.array(env.actions)
     assert np.all(actions >= env.action_space.low) and np.all(actions <= env.action_space.high)
     assert actions[:, 0].max() > 1.0 and actions[:, 1].min() < -1.0  # the whole range is used
-    buffer = sac._members[0].buffer
+    buffer = sac.member_states[0].replay
     stored = buffer.action[: len(buffer)]
     assert np.all(np.abs(stored) <= 1.0)
     np.testing.assert_allclose(sac.action_scale.to_env(stored), actions, atol=1e-5)
@@ -531,7 +531,7 @@ def test_a_finished_members_policy_acts_without_drawing_randomness():
     env = BanditEnv()
     sac = _sac(env, seeds=(5,))
     _train(env, sac, episodes=60)
-    generators = sac._members[0].streams
+    generators = sac.member_states[0].streams
     before = generators.act_generator.get_state()
     policy = sac.policy(0)
     first = policy.act(np.zeros(1, np.float32), deterministic=True)

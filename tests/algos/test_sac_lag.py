@@ -19,6 +19,7 @@ import torch
 
 import envs  # noqa: F401  (registers SafeNav2D-v0 and SafeNav2DHard-v0)
 from algos.common.buffers import ReplayBuffer
+from algos.common.members import episode_cost_rate
 from algos.common.networks import frozen_parameters
 from algos.common.sac_family import DeterministicActorPolicy, MemberBatch, actor_loss
 from algos.sac_lag import (
@@ -27,7 +28,6 @@ from algos.sac_lag import (
     SACLagrangianLearner,
     SACLagrangianSingleConfig,
     cost_target,
-    episode_cost_rate,
     lagrangian_actor_loss,
     penalised_target,
 )
@@ -417,14 +417,14 @@ def test_multiplier_rises_over_the_limit_clips_at_1_5_and_falls_to_0_under_it_pe
     assert agent.lam(0) == agent.lam(1) == 0.0
     episodes(10, 1.0)
     assert agent.lam(0) == pytest.approx(10 * 0.01 * (1.0 - 0.3))  # rising
-    assert agent._members[0].average_cost == 1.0
+    assert agent.member_states[0].average_cost == 1.0
     episodes(300, 1.0)  # 1.5 needs 215 episodes in all
-    assert agent.lam(0) == 1.5 and agent._members[0].multiplier.updates == 310  # the clip
+    assert agent.lam(0) == 1.5 and agent.member_states[0].multiplier.updates == 310  # the clip
     episodes(100, 0.0)
     assert agent.lam(0) == pytest.approx(1.5 - 100 * 0.01 * 0.3)  # falling
     episodes(500, 0.0)
-    assert agent.lam(0) == 0.0 and agent._members[0].average_cost == 0.0  # the floor
-    assert agent.lam(1) == 0.0 and agent._members[1].multiplier.updates == 910  # at the limit
+    assert agent.lam(0) == 0.0 and agent.member_states[0].average_cost == 0.0  # the floor
+    assert agent.lam(1) == 0.0 and agent.member_states[1].multiplier.updates == 910  # at the limit
     assert agent.update([0, 1]) == [{}, {}] and agent.learner.gradient_updates == 0
 
 
@@ -434,14 +434,14 @@ def test_episode_cost_rate_is_cost_per_step_and_the_multiplier_steps_once_per_ep
     for critic in FORMS:
         agent = _agent(ChainEnv(), critic=critic, warmup_steps=10_000)
         _train(lambda: ChainEnv(length=5, reward=0.0, cost=0.5), agent, episodes=3)
-        assert agent._members[0].multiplier.updates == 3
+        assert agent.member_states[0].multiplier.updates == 3
         assert agent.lam(0) == pytest.approx(3 * 0.01 * (0.5 - 0.3))
 
 
 def test_batch_multiplier_steps_once_per_gradient_step_on_the_batch_cost():
     agent = _agent(constant_cost_env(), multiplier_cost="batch")
     (result,) = _train(lambda: constant_cost_env(cost=0.5, length=10), agent, episodes=10)
-    member = agent._members[0]  # 100 steps, learning from step 64: 37 gradient steps
+    member = agent.member_states[0]  # 100 steps, learning from step 64: 37 gradient steps
     assert member.multiplier.updates == member.gradient_updates == 100 - 64 + 1
     assert agent.lam(0) == pytest.approx(37 * 0.01 * (0.5 - 0.3))
     assert result.diagnostics[-1]["average_cost"] == pytest.approx(0.5)
@@ -516,7 +516,7 @@ def test_single_form_critic_learns_the_penalised_value_at_a_fixed_lam():
         ChainEnv(), task=task, critic=SINGLE, gamma=gamma, multiplier_init=1.2, **NO_ENTROPY
     )
     _train(lambda: ChainEnv(length=10, reward=1.0, cost=0.5), agent, episodes=50)
-    assert agent.lam(0) == 1.2 and agent._members[0].multiplier.updates == 50
+    assert agent.lam(0) == 1.2 and agent.member_states[0].multiplier.updates == 50
     assert _mean_q(agent, 0, np.zeros(1, np.float32)) == pytest.approx(0.8, abs=0.06)
 
 
@@ -595,8 +595,8 @@ def test_smoke_finite_and_same_seed_bit_identical_on_nav2d(env_id, critic):
     keys = COMMON_KEYS | {"average_cost"} | (COST_KEYS if critic == SEPARATE else set())
     assert set(last) == keys
     assert all(math.isfinite(v) for diagnostics in first.diagnostics for v in diagnostics.values())
-    assert agent._members[0].gradient_updates == (240 - 60) // 2 + 1
-    assert agent._members[0].multiplier.updates == 3
+    assert agent.member_states[0].gradient_updates == (240 - 60) // 2 + 1
+    assert agent.member_states[0].multiplier.updates == 3
     if env_id == "SafeNav2D-v0":
         _, (other,) = _nav_run(env_id, (4,), critic=critic)
         assert other.episodes != first.episodes
@@ -772,7 +772,7 @@ def test_refusals():
     with pytest.raises(SuiteError, match="at least one member"):
         _agent(env, seeds=())
     agent = _agent(env, seeds=(0, 1), warmup_steps=0)
-    agent._members[0].pending_updates = 1  # member 1 has none due: out of lockstep
+    agent.member_states[0].pending_updates = 1  # member 1 has none due: out of lockstep
     with pytest.raises(SuiteError, match="lockstep"):
         agent.update([0, 1])
     with pytest.raises(SuiteError, match="a checkpoint of 2 members cannot restore 1"):
