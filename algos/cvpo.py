@@ -1440,7 +1440,7 @@ class CVPO(LockstepMembers):
             Member(rng, stream, ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity))
             for rng, stream in zip(rngs, streams)
         ]
-        self._batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
+        self.stacked_batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
 
     # -- the SeedBatchedAlgorithm protocol (the rest: LockstepMembers) ---------------
 
@@ -1461,18 +1461,14 @@ class CVPO(LockstepMembers):
             return reports
         totals = torch.zeros(len(CVPO_DIAGNOSTICS), self.members, dtype=torch.float64)
         for _ in range(steps):
-            totals += self.learner.update_step(self._batch.draw(self.member_states, active), active)
+            batch = self.stacked_batch.draw(self.member_states, active)
+            totals += self.learner.update_step(batch, active)
             for k in active:
                 self.member_states[k].gradient_updates += 1
         means = (totals / steps).tolist()
         for k in active:
             reports[k] = {key: means[index][k] for index, key in enumerate(CVPO_DIAGNOSTICS)}
         return reports
-
-    def finish(self, member: int) -> None:
-        """Member ``member`` is done: its final actor is copied out; its slot trains on zeros."""
-        super().finish(member)
-        self._batch.clear(member)
 
     # -- checkpoints -------------------------------------------------------------
 
@@ -1520,4 +1516,3 @@ class CVPO(LockstepMembers):
         for k, saved in enumerate(state["members"]):
             learner.eta[k] = float(saved["duals"]["eta"])
             learner.lam[k] = float(saved["duals"]["lam"])
-        self._batch.clear()

@@ -90,7 +90,7 @@ import torch
 
 from algos.common.ahp import ahp_weights
 from algos.common.lagrange import LagrangeMultiplier
-from algos.common.members import LockstepMembers, Member, mean_reports
+from algos.common.members import LockstepMembers, Member
 from algos.common.networks import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -558,13 +558,7 @@ class DSAHPSACLearner(SACFamilyLearner):
             self.actor_step(loss_actor)
 
         # (4.2e) temperature, by its closed-form gradient; (4.2f) both streams' targets
-        log_prob = log_prob.detach()  # (K, B)
-        diagnostics: dict[str, torch.Tensor] = {}
-        alpha_loss = self.temperature_step(log_prob)
-        if alpha_loss is not None:
-            diagnostics["alpha_loss"] = alpha_loss  # (K,) before the step
-        self.update_target()
-        self.gradient_updates += 1
+        diagnostics = self.end_step(log_prob)
 
         head_means = losses.q.mean(dim=-1)  # (K, H)
         diagnostics.update(
@@ -572,7 +566,6 @@ class DSAHPSACLearner(SACFamilyLearner):
             nav_critic_loss=losses.navigation.detach(),
             actor_loss=loss_actor.detach(),
             alpha=alpha,
-            entropy=-log_prob.mean(dim=-1),
             q_nav_mean=0.5 * (head_means[:, 0] + head_means[:, 1]),
         )
         if losses.safety is not None:
@@ -720,18 +713,6 @@ class DSAHPSAC(LockstepMembers):
             return multiplier.value
         return self.curriculum_lam(self.progress(member))
 
-    # -- the SeedBatchedAlgorithm protocol (the rest: LockstepMembers) ---------------
-
-    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
-        """The gradient steps due, for every active member at once: each member's mean
-        diagnostics over them, {} for the others or when none was due."""
-        active = list(active)
-        steps = self.take_due_steps(active)
-        # can_learn: tier_capacity >= batch_size keeps the members' replays in step.
-        if steps == 0 or not self.can_learn(active):
-            return [{} for _ in range(self.members)]
-        return mean_reports(self.members, active, (self._gradient_step(active) for _ in range(steps)))
-
     # -- learning ----------------------------------------------------------------
 
     def _draw(self, member: int) -> np.ndarray:
@@ -756,7 +737,7 @@ class DSAHPSAC(LockstepMembers):
         torch.randn((batch_size, self.act_dim), generator=generator, out=self.noise[member])
         return counts
 
-    def _gradient_step(self, members: list[int]) -> dict[int, dict[str, float]]:
+    def gradient_step(self, members: list[int]) -> dict[int, dict[str, float]]:
         """One step for every member: those in ``members`` draw and report; the others'
         slots recompute their last batch and noise, and that is discarded."""
         config = self.config

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from algos.common.buffers import ReplayBuffer
-from algos.common.members import LockstepMembers, Member, StackedBatch, mean_reports
+from algos.common.members import LockstepMembers, Member, StackedBatch
 from algos.common.networks import ActionScale, frozen_parameters
 from algos.common.sac_family import (
     MemberBatch,
@@ -110,22 +110,13 @@ class SACLearner(SACFamilyLearner):
             self.actor_step(loss_actor)
 
         # (4.1d) temperature, by its closed-form gradient; (4.1e) targets
-        log_prob = log_prob.detach()  # (K, B)
-        diagnostics = {}
-        alpha_loss = self.temperature_step(log_prob)
-        if alpha_loss is not None:
-            diagnostics["alpha_loss"] = alpha_loss  # (K,) before the step
-        self.update_target()
-        self.gradient_updates += 1
-
-        diagnostics.update(
-            critic_loss=loss_critic.detach(),
-            actor_loss=loss_actor.detach(),
-            alpha=alpha,
-            entropy=-log_prob.mean(dim=-1),
-            q_mean=q.detach().mean(dim=(1, 2)),
-        )
-        return diagnostics
+        return {
+            **self.end_step(log_prob),
+            "critic_loss": loss_critic.detach(),
+            "actor_loss": loss_actor.detach(),
+            "alpha": alpha,
+            "q_mean": q.detach().mean(dim=(1, 2)),
+        }
 
 
 # ---------------------------------------------------------------------------
@@ -174,24 +165,12 @@ class SAC(LockstepMembers):
             Member(rng, stream, ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity))
             for rng, stream in zip(rngs, streams)
         ]
-        self._batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
+        self.stacked_batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
 
-    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
-        """The gradient steps due, for every active member at once; per member the mean of
-        its steps' diagnostics, or {} where none was taken."""
-        active = list(active)
-        steps = self.take_due_steps(active)
-        if steps == 0 or not self.can_learn(active):
-            return [{} for _ in range(self.members)]
-        return mean_reports(self.members, active, (self._gradient_step(active) for _ in range(steps)))
-
-    def finish(self, member: int) -> None:
-        """Member ``member`` is done: its final actor is copied out; its slot trains on zeros."""
-        super().finish(member)
-        self._batch.clear(member)
-
-    def _gradient_step(self, active: list[int]) -> dict[int, dict[str, float]]:
-        diagnostics = self.learner.gradient_step(self._batch.draw(self.member_states, active))
+    def gradient_step(self, active: list[int]) -> dict[int, dict[str, float]]:
+        """One gradient step of every member; the diagnostics of the active ones."""
+        batch = self.stacked_batch.draw(self.member_states, active)
+        diagnostics = self.learner.gradient_step(batch)
         keys = [key for key in SAC_DIAGNOSTICS if key in diagnostics]
         values = torch.stack([diagnostics[key] for key in keys]).tolist()  # one host copy
         for k in active:
@@ -215,4 +194,3 @@ class SAC(LockstepMembers):
         """Restore a state from :meth:`state_dict` (same spaces, config and members)."""
         self.load_members_state(state["members"])
         self.learner.load_networks_state(state)
-        self._batch.clear()

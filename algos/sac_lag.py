@@ -92,7 +92,6 @@ from algos.common.members import (
     LockstepMembers,
     Member,
     StackedBatch,
-    mean_reports,
     step_multiplier,
 )
 from algos.common.networks import (
@@ -410,20 +409,13 @@ class SACLagrangianLearner(SACFamilyLearner):
         with frozen_parameters(self._critic_parameters):
             loss_actor, log_prob = self.actor_losses(batch.obs, noise[1], alpha, lam)
             self.actor_step(loss_actor)
-        log_prob = log_prob.detach()  # (K, B)
-        diagnostics: dict[str, torch.Tensor] = {}
-        alpha_loss = self.temperature_step(log_prob)
-        if alpha_loss is not None:
-            diagnostics["alpha_loss"] = alpha_loss  # (K,) before the step
-        self.update_target()
-        self.gradient_updates += 1
+        diagnostics = self.end_step(log_prob)  # (4.3e), (4.1e)
 
         head_means = losses.q.mean(dim=-1)  # (K, H)
         diagnostics.update(
             critic_loss=losses.reward.detach(),
             actor_loss=loss_actor.detach(),
             alpha=alpha,
-            entropy=-log_prob.mean(dim=-1),
             q_mean=0.5 * (head_means[:, 0] + head_means[:, 1]),
         )
         if losses.cost is not None:
@@ -507,7 +499,7 @@ class SACLagrangian(LockstepMembers):
             )
             for rng, stream in zip(rngs, streams)
         ]
-        self._batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
+        self.stacked_batch = StackedBatch(len(rngs), config.batch_size, self.obs_dim, self.act_dim)
 
     @property
     def separate_cost_critic(self) -> bool:
@@ -517,28 +509,12 @@ class SACLagrangian(LockstepMembers):
         """Member ``member``'s Lagrange multiplier now."""
         return self.member_states[member].multiplier.value
 
-    # -- the SeedBatchedAlgorithm protocol (the rest: LockstepMembers) ---------------
+    # -- learning (the rest of the protocol: LockstepMembers) -------------------------
 
-    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
-        """The gradient steps due, for every active member at once; per member the mean of
-        its steps' diagnostics, or {} where none was taken."""
-        active = list(active)
-        steps = self.take_due_steps(active)
-        if steps == 0 or not self.can_learn(active):
-            return [{} for _ in range(self.members)]
-        return mean_reports(self.members, active, (self._gradient_step(active) for _ in range(steps)))
-
-    def finish(self, member: int) -> None:
-        """Member ``member`` is done: its final actor is copied out; its slot trains on zeros."""
-        super().finish(member)
-        self._batch.clear(member)
-
-    # -- learning ----------------------------------------------------------------
-
-    def _gradient_step(self, active: Sequence[int]) -> dict[int, dict[str, float]]:
+    def gradient_step(self, active: Sequence[int]) -> dict[int, dict[str, float]]:
         """One gradient step of every member; the diagnostics of the active ones."""
         config = self.config
-        batch = self._batch.draw(self.member_states, active)
+        batch = self.stacked_batch.draw(self.member_states, active)
         lam_values = [state.multiplier.value for state in self.member_states]  # fixed this step
         diagnostics = self.learner.gradient_step(
             batch, torch.tensor(lam_values, dtype=torch.float32)
@@ -589,4 +565,3 @@ class SACLagrangian(LockstepMembers):
             )
         self.load_members_state(state["members"])
         self.learner.load_networks_state(state)
-        self._batch.clear()

@@ -95,9 +95,10 @@ class LockstepMembers:
 
     A subclass sets ``config`` (warmup_steps and the update schedule's fields),
     ``action_scale``, ``obs_dim``, ``act_dim``, ``learner`` (with ``actor``:
-    a member-axis actor with ``member_actor(k)``) and ``member_states``; it
-    writes :meth:`update`, and :meth:`sample_units` where its actor is not a
-    squashed Gaussian.
+    a member-axis actor with ``member_actor(k)``), ``member_states`` and, where
+    it learns from uniform replays, ``stacked_batch``; it writes
+    :meth:`gradient_step` (or :meth:`update`), and :meth:`sample_units` where
+    its actor is not a squashed Gaussian.
     """
 
     config: Any
@@ -106,6 +107,7 @@ class LockstepMembers:
     act_dim: int
     learner: Any
     member_states: list[Member]
+    stacked_batch: StackedBatch | None = None  # a finished member's slot is zeroed
     policy_class: type = DeterministicActorPolicy  # a finished member's final policy
 
     @property
@@ -183,6 +185,23 @@ class LockstepMembers:
             )
         return bool(holding)
 
+    # -- learning ----------------------------------------------------------------------
+
+    def update(self, active: Sequence[int]) -> list[dict[str, float]]:
+        """The gradient steps due, for every active member at once; per member the mean of
+        its steps' diagnostics, or {} where none was taken."""
+        active = list(active)
+        steps = self.take_due_steps(active)
+        if steps == 0 or not self.can_learn(active):
+            return [{} for _ in range(self.members)]
+        return mean_reports(
+            self.members, active, (self.gradient_step(active) for _ in range(steps))
+        )
+
+    def gradient_step(self, active: list[int]) -> dict[int, dict[str, float]]:
+        """One gradient step of every member; the diagnostics of the active ones."""
+        raise NotImplementedError
+
     # -- the end of a member's training --------------------------------------------------
 
     def finish(self, member: int) -> None:
@@ -194,6 +213,8 @@ class LockstepMembers:
         actor = self.learner.actor.member_actor(member)
         actor.requires_grad_(False)
         state.final_actor = actor
+        if self.stacked_batch is not None:
+            self.stacked_batch.clear(member)
 
     def policy(self, member: int) -> Any:
         """A finished member's final policy, deterministic, as an unbatched algorithm."""
@@ -212,6 +233,8 @@ class LockstepMembers:
             raise SuiteError(f"a checkpoint of {len(saved)} members cannot restore {self.members}")
         for k, (state, member_saved) in enumerate(zip(self.member_states, saved)):
             state.load_state(member_saved, self.learner.actor.member_actor(k))
+        if self.stacked_batch is not None:  # an unfinished slot is drawn before it is read
+            self.stacked_batch.clear()
 
 
 def step_multiplier(state: Member, average_cost: float) -> None:

@@ -417,6 +417,20 @@ class SACFamilyLearner:
         """(4.1e) the target critics' polyak step."""
         flat_polyak_(self._target_flat, self._critic_flat, self.config.tau)
 
+    def end_step(self, log_prob: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The end of a gradient step, after the actor's: alpha (4.1d) at the actor's
+        ``log_prob`` (K, B), then the targets (4.1e). Diagnostics, (K,) each: the
+        entropy, and alpha's loss before its step where alpha learns."""
+        log_prob = log_prob.detach()
+        diagnostics = {}
+        alpha_loss = self.temperature_step(log_prob)
+        if alpha_loss is not None:
+            diagnostics["alpha_loss"] = alpha_loss
+        self.update_target()
+        self.gradient_updates += 1
+        diagnostics["entropy"] = -log_prob.mean(dim=-1)
+        return diagnostics
+
     def networks_state(self) -> dict[str, Any]:
         """The trained tensors and optimiser states (not copied)."""
         return {

@@ -891,7 +891,7 @@ def _filled(seeds, config: CVPOConfig, data_seeds=None, transitions: int = 200) 
 
 
 def _update(agent: CVPO, active) -> torch.Tensor:
-    return agent.learner.update_step(agent._batch.draw(agent.member_states, active), active)
+    return agent.learner.update_step(agent.stacked_batch.draw(agent.member_states, active), active)
 
 
 def _random_length_run(seeds, episodes: int = 6, **overrides):

@@ -772,7 +772,7 @@ def test_no_gradient_crosses_members(variant):
     algorithm = _algorithm(RandomLengthEnv(), seeds=(0, 1, 2), config=config)
     for k in range(3):
         _fill(algorithm, 100, seed=k, member=k)
-    algorithm._gradient_step([0, 1, 2])  # fill the batch, noise and weights once
+    algorithm.gradient_step([0, 1, 2])  # fill the batch, noise and weights once
     twin = copy.deepcopy(algorithm)
     with torch.no_grad():
         twin.batch.obs[1].mul_(-1.5)
