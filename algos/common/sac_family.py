@@ -7,9 +7,10 @@ by :func:`suite.batched.train_seed_batched`. Here, once:
 - the loss maths of a reward twin and a cost twin, as pure functions that
   reduce over the last axis (the batch), so the same function serves (B,)
   inputs and (K, B) inputs: (4.1a)-(4.1d) and the twin aggregation;
-- the per-member bookkeeping: the random streams a member draws in its order
+- what a member is made of: the random streams it draws in its order
   (:class:`MemberStreams`), the stacked mini-batch (:class:`MemberBatch`), the
-  update schedule's lockstep check, and a finished member's final policy;
+  update schedule's lockstep check, and a finished member's final policy
+  (the bookkeeping over them: :mod:`algos.common.members`);
 - the trained tensors of SAC, DS-AHP-SAC and both SAC-Lagrangians, their
   optimiser steps and their state (:class:`SACFamilyLearner`).
 """
