@@ -1,7 +1,7 @@
 """Build the leaderboard files from results stores: every run, or one protocol's.
 
 Both write into ``out_dir``: ``leaderboard.md`` (linking the PNGs),
-``leaderboard.csv``, the PNGs (learning curves and headline bar charts per
+``leaderboard.csv``, ``runs.csv`` (one line per run: the per-seed values), the PNGs (learning curves and headline bar charts per
 task, training diagnostics per row) and ``index.html``, one self-contained
 page with all of it.
 """
@@ -17,7 +17,7 @@ from leaderboard.diagnostics import diagnostic_plots
 from leaderboard.html import html_page
 from leaderboard.plots import task_figures
 from leaderboard.protocol import format_seeds, select_protocol_runs
-from leaderboard.render import csv_table, markdown_tables, task_sections
+from leaderboard.render import csv_table, markdown_tables, runs_csv, task_sections
 from suite.errors import SuiteError
 from suite.registry import PROTOCOLS
 from suite.store import ResultsStore
@@ -126,6 +126,7 @@ def _write(
         ) + "\n"
     markdown_path = out_dir / "leaderboard.md"
     csv_path = out_dir / "leaderboard.csv"
+    (out_dir / "runs.csv").write_text(runs_csv(rows), encoding="utf-8")
     html_path = out_dir / "index.html"
     markdown_path.write_text(text, encoding="utf-8")
     csv_path.write_text(csv_table(rows, statistics), encoding="utf-8")

@@ -235,6 +235,33 @@ def csv_table(rows: list[LeaderboardRow], statistics: Statistics | None = None) 
     return buffer.getvalue()
 
 
+RUN_COLUMNS = (
+    "task", "algorithm", "variant", "config_hash", "name", "seed", "episodes", "env_steps",
+    "wall_seconds", "code_version", "execution",
+)
+
+
+def runs_csv(rows: list[LeaderboardRow]) -> str:
+    """The values behind the tables: one line per run (a seed of a row), every metric the
+    run has (empty where its task has none), how long it trained and with which code."""
+    names = display_names(rows)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow([*RUN_COLUMNS, *CSV_METRICS])
+    for row in rows:
+        for score in row.runs:
+            run = score.run
+            writer.writerow([
+                row.key.task, row.key.algorithm, row.key.variant, row.key.config_hash,
+                names[row.key], run.key.seed, run.episodes_budget,
+                "" if run.env_steps is None else run.env_steps,
+                "" if run.wall_seconds is None else f"{run.wall_seconds:.1f}",
+                run.code_version, run.execution or "",
+                *(_number(score.metrics.get(metric, math.nan)) for metric in CSV_METRICS),
+            ])
+    return buffer.getvalue()
+
+
 def _task_metrics(task_rows: list[LeaderboardRow]) -> tuple[str, ...]:
     # Eval columns where any row has held-out evaluations (the others show n/a).
     with_evaluations = any(row.has_evaluations for row in task_rows)

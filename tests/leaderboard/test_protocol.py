@@ -104,6 +104,23 @@ def test_protocol_files_carry_the_statistics(protocol_board):
     assert files.markdown.read_text(encoding="utf-8") == text
 
 
+def test_runs_csv_has_one_line_per_run_with_its_values(protocol_board):
+    runs = list(csv.DictReader(io.StringIO(
+        (protocol_board.csv.parent / "runs.csv").read_text())))
+    assert [(run["name"], run["seed"]) for run in runs] == [
+        ("ds-ahp-sac", "0"), ("ds-ahp-sac", "1"), ("ds-ahp-sac", "2"),
+        ("sac", "0"), ("sac", "1"), ("random", "0"), ("random", "1"), ("random", "2"),
+    ]
+    # Scored over the protocol's episodes 3-6: ds-ahp-sac seed 1 succeeds in 3 of 4.
+    assert float(runs[1]["sr"]) == 0.75 and float(runs[3]["sr"]) == 0.25
+    assert runs[0]["episodes"] == "6" and runs[0]["code_version"] == "test"
+    # The board's mean is the mean of these lines.
+    board = {row["name"]: row for row in csv.DictReader(io.StringIO(
+        protocol_board.csv.read_text()))}
+    sac_vr = [float(run["vr"]) for run in runs if run["name"] == "sac"]
+    assert float(board["sac"]["vr_mean"]) == pytest.approx(sum(sac_vr) / 2, rel=1e-9)
+
+
 def test_protocols_are_found_by_id(tmp_path, store):
     files = build_protocol_leaderboard(store, "main", tmp_path / "main")
     assert "0 of 35 runs finished" in files.text  # the tiny runs are none of main's
