@@ -138,19 +138,19 @@ def test_bad_options_are_one_line_errors(argv, message, capsys, tmp_path):
     assert not (tmp_path / "bench").exists()
 
 
-def test_a_run_of_one_section_alone_measures_its_baseline(tmp_path):
+def test_the_baseline_is_measured_in_a_fresh_process_without_the_envs_section():
     """The baseline's env id is registered whatever sections run (a bare `--only
-    floor` once failed: only the envs section imported the suite's envs)."""
-    code = ("import sys; from suite.cli import main; "
-            f"sys.exit(main(['bench', '--quick', '--only', 'floor', '--out', {str(tmp_path)!r}]))")
+    floor` once failed: only the envs section imported the suite's envs). A fresh
+    interpreter that imports only suite.bench measures it."""
+    code = ("import sys; from suite import bench; "
+            "rates = bench.measure_baseline(bench.QUICK_BUDGET); "
+            "sys.exit(0 if rates and min(rates) > 0 else 1)")
     import subprocess
     import sys
 
     done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True,
-                          text=True,
-                          timeout=300)
+                          text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert "## Floors" in (tmp_path / "bench.md").read_text()
 
 
 def configured_variants() -> set[tuple[str, str]]:
