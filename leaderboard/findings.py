@@ -65,6 +65,29 @@ def settings_sentence(rows: Sequence[LeaderboardRow]) -> str:
     return "; ".join(parts) + "."
 
 
+def budget_sentence(rows: Sequence[LeaderboardRow]) -> str | None:
+    """Which rows keep the task's cost limit on average (mean cost rate over seeds), and
+    whether the limit binds at all: where every row is under it, no constraint is active."""
+    task = rows[0].task
+    names = display_names(list(rows))
+    rates = {names[row.key]: row.summary("cost_rate").mean for row in rows if row.runs}
+    rates = {name: rate for name, rate in rates.items() if not math.isnan(rate)}
+    if not rates:
+        return None
+    over = [name for name, rate in rates.items() if rate > task.cost_limit]
+    span = f"{min(rates.values()):.3f}-{max(rates.values()):.3f}"
+    if not over:
+        return (
+            f"Budget: every row's mean cost rate ({span}) is under the limit "
+            f"{task.cost_limit:g}, so the limit does not bind: a constrained method's "
+            "multiplier has nothing to push against here."
+        )
+    return (
+        f"Budget: mean cost rates {span} against the limit {task.cost_limit:g}; over it: "
+        + ", ".join(f"{name} {rates[name]:.3f}" for name in over) + "."
+    )
+
+
 def claim_comparisons(
     claim: Claim, rows: Sequence[LeaderboardRow]
 ) -> list[Comparison]:
@@ -125,6 +148,9 @@ def findings(
 ) -> list[str]:
     """The paragraphs of a task's findings: its settings, then every claim it can test."""
     paragraphs = [settings_sentence(rows)]
+    budget = budget_sentence(rows)
+    if budget is not None:
+        paragraphs.append(budget)
     testable = [
         claim for claim in claims
         if all(claim.metric in row.metric_names() for row in rows if row.runs)

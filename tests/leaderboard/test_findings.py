@@ -7,7 +7,7 @@ import scipy.stats
 
 from leaderboard.aggregate import GroupKey, LeaderboardRow, RunScore
 from leaderboard.build import build_protocol_leaderboard
-from leaderboard.findings import _holm, claim_comparisons, claim_sentence
+from leaderboard.findings import _holm, budget_sentence, claim_comparisons, claim_sentence
 from suite.store import ResultsStore
 from tasks import nav2d
 from tasks.protocols import Claim
@@ -87,6 +87,25 @@ def test_a_protocol_board_states_its_settings_and_tests_its_claims(tmp_path):
     assert "random† 0.008" in text
     html = board.html.read_text(encoding="utf-8")
     assert "<h3>What the runs show</h3>" in html and "Claim: ds-ahp-sac" in html
+
+
+def _cost_rate_row(algorithm: str, rates) -> LeaderboardRow:
+    runs = [RunScore(run=None, episodes=[], metrics={"cost_rate": rate}) for rate in rates]
+    return LeaderboardRow(GroupKey("nav2d", algorithm, "default", "hash"), nav2d.NAV2D, runs)
+
+
+def test_the_budget_sentence_says_whether_the_limit_binds():
+    under = [_cost_rate_row("a", [0.10, 0.20]), _cost_rate_row("b", [0.25, 0.29])]
+    assert budget_sentence(under) == (
+        "Budget: every row's mean cost rate (0.150-0.270) is under the limit 0.3, so the "
+        "limit does not bind: a constrained method's multiplier has nothing to push against "
+        "here."
+    )
+    over = [*under, _cost_rate_row("c", [0.40, 0.30])]
+    assert budget_sentence(over) == (
+        "Budget: mean cost rates 0.150-0.350 against the limit 0.3; over it: c 0.350."
+    )
+    assert budget_sentence([_cost_rate_row("empty", [])]) is None
 
 
 def test_a_claim_must_say_which_way_is_better():
