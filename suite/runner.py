@@ -235,15 +235,23 @@ def code_version() -> str:
     return _source_version() + numerics_tag()
 
 
-def _source_version() -> str:
-    root = Path(__file__).resolve().parent.parent
+# What the suite writes into its own tree (the committed boards and bench): outputs,
+# not code, so rebuilding a board does not mark the next runs "+dirty".
+OUTPUT_PATHS = ("leaderboard/results", "leaderboard/bench")
+
+
+SOURCE_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _source_version(root: Path = SOURCE_ROOT) -> str:
     try:
         commit = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
             capture_output=True, text=True, check=True, timeout=5,
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+             ".", *(f":(exclude){path}" for path in OUTPUT_PATHS)],
             capture_output=True, text=True, check=True, timeout=5,
         ).stdout.strip()
         return commit + ("+dirty" if dirty else "")
