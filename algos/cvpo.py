@@ -155,6 +155,7 @@ from algos.common.networks import (
 from algos.common.products import batched_affine, product_into
 from algos.common.sac_family import (
     TWIN_AGGREGATIONS,
+    DeterministicActorPolicy,
     MemberBatch,
     MemberStreams,
     aggregate_twin,
@@ -163,7 +164,7 @@ from algos.common.sac_family import (
     twin_critic_loss,
 )
 from suite.errors import SuiteError
-from suite.types import EpisodeRecord, TaskSpec, Transition
+from suite.types import TaskSpec
 
 __all__ = ["CVPO", "CVPOConfig", "CVPOLearner", "CholeskyGaussianActor"]
 
@@ -881,35 +882,15 @@ def sample_actions(
     return mean.unsqueeze(-2) + noise @ scale_tril.transpose(-2, -1)
 
 
-class CholeskyActorPolicy:
+class CholeskyActorPolicy(DeterministicActorPolicy):
     """A finished member's final actor as an unbatched algorithm, for held-out evaluation.
 
     Acts with the mean mu(s), scaled to the env's box; it does not learn.
     """
 
-    def __init__(self, actor: CholeskyGaussianActor, action_scale: ActionScale) -> None:
-        self.actor = actor
-        self.action_scale = action_scale
-
-    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
-        if not deterministic:
-            raise SuiteError("a member's final policy acts deterministically only")
-        obs_tensor = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, -1))
-        with torch.inference_mode():
-            mean, _ = self.actor(obs_tensor)
-        return self.action_scale.to_env(mean[0].numpy())
-
-    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
-        raise SuiteError("a member's final policy does not learn")
-
-    def update(self) -> dict[str, float]:
-        return {}
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"actor": self.actor.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.actor.load_state_dict(state["actor"])
+    def unit_action(self, obs: torch.Tensor) -> np.ndarray:
+        mean, _ = self.actor(obs)
+        return mean[0].numpy()
 
 
 # ---------------------------------------------------------------------------

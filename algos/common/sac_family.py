@@ -272,8 +272,12 @@ class DeterministicActorPolicy:
             raise SuiteError("a member's final policy acts deterministically only")
         obs_tensor = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(1, -1))
         with torch.inference_mode():
-            unit = self.actor.deterministic(obs_tensor)[0].numpy()
+            unit = self.unit_action(obs_tensor)
         return self.action_scale.to_env(unit)
+
+    def unit_action(self, obs: torch.Tensor) -> np.ndarray:
+        """(1, obs_dim) -> (act_dim,) the deterministic action in the unit box: tanh(mean)."""
+        return self.actor.deterministic(obs)[0].numpy()
 
     def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
         raise SuiteError("a member's final policy does not learn")
