@@ -55,7 +55,7 @@ from suite.config import build_config
 from suite.errors import ConfigError, SuiteError
 from suite.registry import ALGORITHMS
 from suite.types import SeedBatchedAlgorithm, TaskSpec, Transition
-from tests.probe_envs import ChainEnv, TradeoffBanditEnv, constant_cost_env
+from tests.probe_envs import ChainEnv, RandomLengthEnv, TradeoffBanditEnv, constant_cost_env
 from tests.tiny import TINY
 
 TASK = TaskSpec(id="probe", env_id="probe", episodes=100)
@@ -123,35 +123,6 @@ DIAGNOSTIC_KEYS = {
     "weighted_log_likelihood",
     "policy_std",
 }
-
-
-class RandomLengthEnv(gym.Env):
-    """Episodes of 3-30 steps, the length drawn at reset from ``np_random``; observations
-    uniform in [-1, 1]^3 whatever the actions; reward -|a - obs[:2]|^2, cost max(0, a_0).
-    Members on these finish their budgets at different steps."""
-
-    metadata: ClassVar[dict] = {"render_modes": []}
-
-    def __init__(self) -> None:
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self._obs = np.zeros(3, dtype=np.float32)
-        self._length = self._steps = 0
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        self._length = int(self.np_random.integers(3, 31))
-        self._steps = 0
-        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
-        return self._obs.copy(), {}
-
-    def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        reward = -float(np.sum((action - self._obs[:2]) ** 2))
-        cost = max(0.0, float(action[0]))
-        self._steps += 1
-        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
-        return self._obs.copy(), reward, False, self._steps >= self._length, {"cost": cost}
 
 
 def _cvpo(env: gym.Env, seeds=(0,), task: TaskSpec = TASK, base=FAST, **overrides) -> CVPO:

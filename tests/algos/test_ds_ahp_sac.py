@@ -12,7 +12,6 @@ import copy
 import dataclasses
 import io
 import math
-from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -54,7 +53,7 @@ from suite.errors import ConfigError, SuiteError
 from suite.registry import ALGORITHMS
 from suite.rollout import EpisodeTally
 from suite.types import SeedBatchedAlgorithm, TaskSpec, Transition
-from tests.probe_envs import ChainEnv, TradeoffBanditEnv
+from tests.probe_envs import ChainEnv, RandomLengthEnv, TradeoffBanditEnv
 from tests.states import assert_states_equal
 from tests.tiny import TINY as TINY_SETTINGS
 
@@ -99,35 +98,6 @@ DIAGNOSTIC_KEYS = {
     "q_nav_mean",
 } | {f"{prefix}_{tier}" for prefix in ("W", "size", "td_ema") for tier in "ABCD"}
 SAFETY_KEYS = {"safe_critic_loss", "q_safe_mean"}
-
-
-class RandomLengthEnv(gym.Env):
-    """Episodes of 3-30 steps, the length drawn at reset from ``np_random``; observations
-    uniform in [-1, 1]^3 whatever the actions; reward -|a - obs[:2]|^2, cost max(0, a_0).
-    Members on it finish their episode budgets at different steps."""
-
-    metadata: ClassVar[dict] = {"render_modes": []}
-
-    def __init__(self) -> None:
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self._obs = np.zeros(3, dtype=np.float32)
-        self._length = self._steps = 0
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        self._length = int(self.np_random.integers(3, 31))
-        self._steps = 0
-        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
-        return self._obs.copy(), {}
-
-    def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        reward = -float(np.sum((action - self._obs[:2]) ** 2))
-        cost = max(0.0, float(action[0]))
-        self._steps += 1
-        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
-        return self._obs.copy(), reward, False, self._steps >= self._length, {"cost": cost}
 
 
 RANDOM_LENGTH = TaskSpec(id="random-length", env_id="random-length", episodes=12)

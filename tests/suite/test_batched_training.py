@@ -28,49 +28,9 @@ from suite.types import TaskSpec
 from tasks import NAV2D
 from tests.tiny import TINY
 
-
-class RandomLengthEnv(gym.Env):
-    """Episodes of 3-30 steps, the length drawn at reset from ``np_random``.
-
-    Observations are uniform in [-1, 1]^3, drawn every step independently of
-    the actions, so two runs with one seed see the same lengths and states
-    whatever their policies do. Reward -|a - obs[:2]|^2 and cost max(0, a_0)
-    are smooth in the action (a rounding-level change of a policy changes
-    them at rounding level only). ``report_cost=False`` leaves info['cost'] out;
-    ``action_bound`` b gives the action box [-b, b]^2 (clipped to [-1, 1] inside).
-    """
-
-    metadata: ClassVar[dict] = {"render_modes": []}
-
-    def __init__(self, report_cost: bool = True, action_bound: float = 1.0) -> None:
-        self.report_cost = bool(report_cost)
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(
-            -action_bound, action_bound, shape=(2,), dtype=np.float32
-        )
-        self._obs = np.zeros(3, dtype=np.float32)
-        self._length = self._steps = 0
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        self._length = int(self.np_random.integers(3, 31))
-        self._steps = 0
-        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
-        return self._obs.copy(), {"length": self._length}
-
-    def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        reward = -float(np.sum((action - self._obs[:2]) ** 2))
-        cost = max(0.0, float(action[0]))
-        self._steps += 1
-        self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
-        info = {"cost": cost} if self.report_cost else {}
-        return self._obs.copy(), reward, False, self._steps >= self._length, info
-
-
 ENV_ID = "SuiteTestRandomLength-v0"
 if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point="tests.suite.test_batched_training:RandomLengthEnv")
+    gym.register(ENV_ID, entry_point="tests.probe_envs:RandomLengthEnv")
 NAV2D_TEST = dataclasses.replace(
     NAV2D, id="nav2d-batched-test", eval_episodes=2, description="test only"
 )
