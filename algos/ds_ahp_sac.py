@@ -89,7 +89,11 @@ import numpy as np
 import torch
 
 from algos.common.ahp import ahp_weights
-from algos.common.lagrange import LagrangeMultiplier
+from algos.common.lagrange import (
+    LagrangeMultiplier,
+    check_multiplier_settings,
+    multiplier_from_settings,
+)
 from algos.common.members import LockstepMembers, Member
 from algos.common.networks import (
     LOG_STD_MAX,
@@ -384,13 +388,7 @@ class DSAHPSACConfig:
             raise ValueError(f"td_ema_rate must be in (0, 1], got {self.td_ema_rate}")
         if self.importance_exponent < 0:
             raise ValueError(f"importance_exponent must be >= 0, got {self.importance_exponent}")
-        if not self.multiplier_lr > 0:
-            raise ValueError(f"multiplier_lr must be positive, got {self.multiplier_lr}")
-        if not 0.0 <= self.multiplier_init <= self.multiplier_max:
-            raise ValueError(
-                f"need 0 <= multiplier_init <= multiplier_max, got {self.multiplier_init} "
-                f"and {self.multiplier_max}"
-            )
+        check_multiplier_settings(self)
 
     @property
     def dual_stream(self) -> bool:
@@ -681,13 +679,7 @@ class DSAHPSAC(LockstepMembers):
         config = self.config
         if config.dual_stream:
             return None
-        return LagrangeMultiplier(
-            cost_limit=self.task.cost_limit,
-            initial_value=config.multiplier_init,
-            lr=config.multiplier_lr,
-            lower=0.0,
-            upper=config.multiplier_max,
-        )
+        return multiplier_from_settings(config, self.task.cost_limit)
 
     # -- schedules -------------------------------------------------------------------
 

@@ -87,7 +87,10 @@ import numpy as np
 import torch
 
 from algos.common.buffers import ReplayBuffer
-from algos.common.lagrange import LagrangeMultiplier
+from algos.common.lagrange import (
+    check_multiplier_settings,
+    multiplier_from_settings,
+)
 from algos.common.members import (
     LockstepMembers,
     Member,
@@ -160,13 +163,7 @@ class SACLagrangianConfig(SACConfig):
                 raise ValueError(
                     f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
                 )
-        if not self.multiplier_lr > 0:
-            raise ValueError(f"multiplier_lr must be positive, got {self.multiplier_lr}")
-        if not 0.0 <= self.multiplier_init <= self.multiplier_max:
-            raise ValueError(
-                f"need 0 <= multiplier_init <= multiplier_max, got {self.multiplier_init} "
-                f"and {self.multiplier_max}"
-            )
+        check_multiplier_settings(self)
 
     @property
     def separate_cost_critic(self) -> bool:
@@ -489,13 +486,7 @@ class SACLagrangian(LockstepMembers):
                 rng,
                 stream,
                 ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity),
-                LagrangeMultiplier(
-                    cost_limit=task.cost_limit,
-                    initial_value=config.multiplier_init,
-                    lr=config.multiplier_lr,
-                    lower=0.0,
-                    upper=config.multiplier_max,
-                ),
+                multiplier_from_settings(config, task.cost_limit),
             )
             for rng, stream in zip(rngs, streams)
         ]

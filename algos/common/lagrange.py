@@ -78,3 +78,26 @@ class LagrangeMultiplier:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.value = float(state["value"])
         self.updates = int(state["updates"])
+
+
+def check_multiplier_settings(config: Any) -> None:
+    """The multiplier fields of a config (``multiplier_lr``, ``multiplier_init``,
+    ``multiplier_max``): a positive learning rate and 0 <= init <= max."""
+    if not config.multiplier_lr > 0:
+        raise ValueError(f"multiplier_lr must be positive, got {config.multiplier_lr}")
+    if not 0.0 <= config.multiplier_init <= config.multiplier_max:
+        raise ValueError(
+            f"need 0 <= multiplier_init <= multiplier_max, got {config.multiplier_init} "
+            f"and {config.multiplier_max}"
+        )
+
+
+def multiplier_from_settings(config: Any, cost_limit: float) -> LagrangeMultiplier:
+    """A member's multiplier in [0, multiplier_max], from its config's multiplier fields."""
+    return LagrangeMultiplier(
+        cost_limit=cost_limit,
+        initial_value=config.multiplier_init,
+        lr=config.multiplier_lr,
+        lower=0.0,
+        upper=config.multiplier_max,
+    )
