@@ -19,6 +19,12 @@ MATRIX_STRONG = (
     (9.0, 9.0, 6.0, 1.0),
 )
 
+# SPEC 4.7: every Lagrangian method's multiplier in the study's settings (lr 0.01 on the
+# per-step cost, clipped at 1.5) and in Stooke et al.'s PID form, as named variants.
+STUDY_MULTIPLIER = {"multiplier_unit": "step", "multiplier_lr": 0.01, "multiplier_max": 1.5}
+PID_MULTIPLIER = {"multiplier": "pid"}
+LAGRANGIAN_VARIANTS = {"study-multiplier": STUDY_MULTIPLIER, "pid": PID_MULTIPLIER}
+
 register_algorithm(
     "random",
     "algos.random_policy:RandomPolicy",
@@ -48,6 +54,10 @@ register_algorithm(
         # D > C > A > B, one milder, one stronger (CR 0.018 and 0.058; see tests/algos/test_ahp.py).
         "matrix-mild": {"comparison_matrix": MATRIX_MILD},
         "matrix-strong": {"comparison_matrix": MATRIX_STRONG},
+        # SPEC 4.7 [ours]: the safety weight max(lambda_t, lam), lam a Lagrange multiplier
+        # on the task's budget, so the study's method enters the feasibility test.
+        "budget": {"safety_weight": "budget"},
+        "budget-pid": {"safety_weight": "budget", **PID_MULTIPLIER},
     },
     batched=True,
 )
@@ -58,7 +68,7 @@ register_algorithm(
         "PPO-Lagrangian: clipped PPO with reward and cost GAE, separate value networks, a "
         "Lagrange multiplier on the episode cost (SPEC 4.4); variant pid: Stooke et al.'s PID form"
     ),
-    variants={"pid": {"multiplier": "pid"}},
+    variants=LAGRANGIAN_VARIANTS,
     relative_cost=0.3,  # per-run training time on nav2d: 43 s against SAC's 161 s
 )
 register_algorithm(
@@ -75,9 +85,10 @@ register_algorithm(
     "algos.sac_lag:SACLagrangian",
     description=(
         "SAC-Lagrangian, the common form: SAC plus a separate twin cost critic, actor loss "
-        "alpha log pi - Q_r + lam Q_c, lam by projected ascent on each episode's cost rate (SPEC 4.3)"
+        "alpha log pi - Q_r + lam Q_c, lam by projected ascent on each episode's cost over its "
+        "budget (SPEC 4.3, 4.7)"
     ),
-    variants={"cost-min": {"cost_aggregation": "min"}},
+    variants={"cost-min": {"cost_aggregation": "min"}, **LAGRANGIAN_VARIANTS},
     batched=True,
 )
 register_algorithm(
@@ -89,6 +100,7 @@ register_algorithm(
         "SAC-Lagrangian, the study's form: one twin critic on the penalised reward r - lam c, "
         "the multiplier of sac-lag (the critic of DS-AHP-SAC's no-ds ablation; SPEC 4.3)"
     ),
+    variants=LAGRANGIAN_VARIANTS,
     batched=True,
 )
 register_algorithm(

@@ -12,8 +12,13 @@ steps collected by pi_old; E is the mean over the rollout.
     (4.5b) surrogates  rho = pi_theta(a|s) / pi_old(a|s),
                        L_r(theta) = E[rho * A_r],  L_c(theta) = E[rho * A_c];
                        g = grad L_r, b = grad L_c at theta_old
-    (4.5c) constraint  c = J_c(pi_old) - d, with J_c the rollout's mean cost
-                       per step and d = task.cost_limit (0.30 per step)
+    (4.5c) constraint  c = J_c(pi_old) - d per step, the unit of L_c: over the
+                       episodes that finished in the rollout, the mean of
+                       each one's cost / length against the mean of its
+                       budget / length (task.episode_budget, SPEC 4.7;
+                       0.30 per step in the study's form); a rollout in
+                       which none finished uses its mean cost per step
+                       against a full-length episode's budget per step
     (4.5d) trust       KL_bar(theta) = E_s[KL(pi_old(.|s) || pi_theta(.|s))] <= delta,
                        H = Hessian of KL_bar at theta_old (the Fisher matrix),
                        products H v by double backprop, with damping;
@@ -105,6 +110,7 @@ from algos.common.conjugate_gradient import (
     set_flat_parameters,
 )
 from algos.common.flat import FlatParameters, flat_adam, flat_step
+from algos.common.lagrange import constraint_measure
 from algos.common.networks import ActionScale
 from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork, policy_kl
 from algos.common.rollout_buffer import (
@@ -446,12 +452,23 @@ class CPO:
 
     # -- learning ----------------------------------------------------------------
 
+    def _constraint_value(self, data: RolloutData) -> float:
+        """(4.5c) c = J_c - d per step, on the rollout's finished episodes where it has any."""
+        collector = self.collector
+        if collector.episode_costs:
+            cost, budget = constraint_measure(
+                self.task, collector.episode_costs, collector.episode_lengths, unit="step"
+            )
+            return cost - budget
+        steps = self.task.max_episode_steps
+        return float(data.cost.mean()) - self.task.episode_budget(steps) / steps
+
     def _policy_step(self, data: RolloutData) -> dict[str, float]:
         config = self.config
         obs, action, old_log_prob = data.obs, data.action, data.log_prob  # (T, .), (T, A), (T,)
         advantage_reward = normalize(data.advantage_reward)  # (4.5a)
         advantage_cost = center(data.advantage_cost)
-        c = float(data.cost.mean()) - self.task.cost_limit  # (4.5c)
+        c = self._constraint_value(data)  # (4.5c)
         parameters = list(self.policy.parameters())
 
         with torch.no_grad():

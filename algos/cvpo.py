@@ -67,18 +67,22 @@ means within a member and the optimised losses are sums over members, so
 member k's gradient is its own term's, and its run does not depend on which
 or how many other seeds share its batch (tested bit for bit).
 
-The cost-limit conversion. SPEC 4.6's limit is a per-step average cost d
-(``task.cost_limit`` = 0.30); the E-step constrains the discounted cost value
-Q_c, so d becomes
+The cost-limit conversion. The task's budget is on the episode cost (SPEC
+4.7: d per episode, or 0.30 x its length in the study's form); the E-step
+constrains the discounted cost value Q_c, so d becomes, per member,
 
-    q_c_limit = d (1 - gamma^H) / (1 - gamma),   H = task.max_episode_steps (300)
+    q_c_limit = r (1 - gamma^L) / (1 - gamma),   r = d_bar / L
 
-the discounted cost of H steps at cost rate d (the original code's
-``qc_thres``): 0.30 * 95.1 = 28.53 with gamma = 0.99. ``cost_value_horizon =
-"infinite"`` uses d / (1 - gamma) = 30.0 instead, the fixed point of a
-critic that bootstraps through truncation for a stationary cost rate d (the
-episode form is about 5% tighter for such states); ``cost_value_limit`` sets
-q_c_limit directly. With H = 1 (a one-step task) the episode form is d itself.
+with L the mean length of the member's last 20 finished episodes and d_bar
+their mean budget (a full-length episode before any has finished): the
+discounted cost of an L-step episode that spends its budget at an even rate,
+the original code's ``qc_thres`` with the horizon measured instead of fixed
+at the time limit, since goal-terminated episodes end early. In the study's
+form r = 0.30 per step whatever the lengths; at L = 300 the limit is 0.30 *
+95.1 = 28.53 with gamma = 0.99. ``cost_value_horizon = "infinite"`` uses r /
+(1 - gamma) instead, the fixed point of a critic that bootstraps through
+truncation for a stationary cost rate r; ``cost_value_limit`` sets q_c_limit
+directly. With L = 1 (a one-step task) the episode form is d itself.
 
 The policy [as the original's CholeskyGaussianActor]: a Gaussian with a
 state-dependent mean mu(s) = tanh(.) and a full covariance Sigma(s) = L L^T,
@@ -216,10 +220,11 @@ class CVPOConfig:
     dual_method: str = "SLSQP"
     dual_max_iterations: int = 50  # its iteration cap per update [ours; the original: 10]
     dual_tolerance: float = 1e-8  # its ``tol`` [ours]
-    # q_c_limit from task.cost_limit d: "episode" d (1 - gamma^H) / (1 - gamma) with
-    # H = task.max_episode_steps [ours, as the original], or "infinite" d / (1 - gamma)
+    # q_c_limit from the budget at rate r per step: "episode" r (1 - gamma^L) / (1 - gamma)
+    # with L the measured episode length [ours, as the original with H = L], or
+    # "infinite" r / (1 - gamma)
     cost_value_horizon: str = "episode"
-    # q_c_limit given directly; overrides cost_value_horizon and task.cost_limit
+    # q_c_limit given directly; overrides cost_value_horizon and the task's budget
     cost_value_limit: float | None = None
     # -- M-step
     m_step_iterations: int = 5  # Adam steps of (4.6i) per update [ours, as the original]
@@ -316,12 +321,20 @@ def cost_value_limit(cost_limit: float, gamma: float, horizon: int | None) -> fl
     return cost_limit * (1.0 - gamma**horizon) / (1.0 - gamma)
 
 
-def q_cost_limit_for(config: CVPOConfig, task: TaskSpec) -> float:
-    """The E-step's Q_c limit for ``task`` (see the module docstring's conversion)."""
+def q_cost_limit_for(
+    config: CVPOConfig, task: TaskSpec, recent_episodes: Sequence[tuple[float, int]] = ()
+) -> float:
+    """The E-step's Q_c limit for ``task`` (see the module docstring's conversion), from a
+    member's recent finished episodes (cost, length); a full-length one where none."""
     if config.cost_value_limit is not None:
         return float(config.cost_value_limit)
-    horizon = None if config.cost_value_horizon == "infinite" else task.max_episode_steps
-    return cost_value_limit(task.cost_limit, config.gamma, horizon)
+    lengths = [length for _, length in recent_episodes] or [task.max_episode_steps]
+    mean_length = max(sum(lengths) / len(lengths), 1.0)
+    mean_budget = sum(task.episode_budget(length) for length in lengths) / len(lengths)
+    rate = mean_budget / mean_length
+    if config.cost_value_horizon == "infinite":
+        return cost_value_limit(rate, config.gamma, None)
+    return rate * (1.0 - config.gamma**mean_length) / (1.0 - config.gamma)
 
 
 # ---------------------------------------------------------------------------
@@ -1049,6 +1062,7 @@ CVPO_DIAGNOSTICS = (
     "q_cost_mean",
     "eta",
     "lam",
+    "lam_at_clip",
     "dual_iterations",
     "e_step_kl",
     "weights_entropy",
@@ -1163,7 +1177,8 @@ class CVPOLearner:
         self.config = config
         self.obs_dim = int(obs_dim)
         self.act_dim = int(act_dim)
-        self.q_cost_limit = float(q_cost_limit)
+        # Each member's limit, set before every update by CVPO from its own episodes.
+        self.q_cost_limits = [float(q_cost_limit)] * len(network_seeds)
         self.members = len(network_seeds)
         self.update_generators = list(update_generators)
 
@@ -1267,7 +1282,7 @@ class CVPOLearner:
                 q_reward_numpy[k],
                 q_cost_numpy[k],
                 epsilon=config.epsilon,
-                q_cost_limit=self.q_cost_limit,
+                q_cost_limit=self.q_cost_limits[k],
                 lam_max=config.lam_max,
                 initial_eta=self.eta[k],
                 initial_lam=self.lam[k],
@@ -1359,11 +1374,13 @@ class CVPOLearner:
                 "q_cost_mean": cost_q.detach().mean(dim=(1, 2)),
                 "eta": eta,
                 "lam": lam,
+                # 1.0 where lam sits at its cap (the board's time at the clip)
+                "lam_at_clip": (lam >= config.lam_max).to(torch.float64),
                 "dual_iterations": iterations,
                 "e_step_kl": weights_kl_to_uniform(weights).mean(dim=-1),
                 "weights_entropy": weights_entropy(weights).mean(dim=-1),
                 "weighted_q_cost": (weights * q_cost).sum(dim=-1).mean(dim=-1),
-                "q_cost_limit": torch.full((self.members,), self.q_cost_limit, dtype=torch.float64),
+                "q_cost_limit": torch.tensor(self.q_cost_limits, dtype=torch.float64),
             }
             values = {**e_step, **m_step}
             return torch.stack([values[key].double() for key in CVPO_DIAGNOSTICS])
@@ -1441,6 +1458,10 @@ class CVPO(LockstepMembers):
         if steps == 0 or not self.can_learn(active):
             return reports
         totals = torch.zeros(len(CVPO_DIAGNOSTICS), self.members, dtype=torch.float64)
+        for k in active:
+            self.learner.q_cost_limits[k] = q_cost_limit_for(
+                self.config, self.task, self.member_states[k].recent_episodes
+            )
         for _ in range(steps):
             batch = self.stacked_batch.draw(self.member_states, active)
             totals += self.learner.update_step(batch, active)

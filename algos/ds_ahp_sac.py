@@ -44,12 +44,17 @@ tiered AHP replay and replaces the two streams by the critic of SPEC 4.3's
     (4.3-single) y = (r - lam c) + gamma (1 - done) (min_i Q_targ^i(s', a') - alpha log pi(a'|s'))
                  L_actor = E[alpha log pi(a~|s) - min_i Q^i(s, a~)]
 
-with lam member k's Lagrange multiplier (:mod:`algos.common.lagrange`; lr 0.01,
-clipped to [0, 1.5], limit ``task.cost_limit`` per step). **[ours]** Its
-"average cost" is the cost rate (episode cost / length) of each finished
-episode, one multiplier step per episode (``multiplier_cost="episode"``); the
-alternative ``"batch"`` steps it after every gradient step on the mini-batch's
-mean cost, which the AHP weights bias towards the costly tiers.
+with lam member k's Lagrange multiplier (:mod:`algos.common.lagrange`, the
+settings of sac-lag-single: one step per finished episode on its cost against
+its budget d, SPEC 4.7).
+
+**[ours]** The ``budget`` variant (``safety_weight="budget"``, SPEC 4.7) keeps
+both streams and puts the study's method under the task's budget: its safety
+weight is max(lambda_t, lam), lam a Lagrange multiplier of the same settings
+on each finished episode's cost against d, so the curriculum stays its floor
+and the multiplier raises the weight while the budget is exceeded. The
+default (``"curriculum"``) is the study's fixed-penalty method, whose
+trade-off curve is its lambda_max sweep.
 
 Why the code is shaped so:
 
@@ -90,11 +95,11 @@ import torch
 
 from algos.common.ahp import ahp_weights
 from algos.common.lagrange import (
-    LagrangeMultiplier,
+    MultiplierSettings,
     check_multiplier_settings,
-    multiplier_from_settings,
+    make_multiplier,
 )
-from algos.common.members import LockstepMembers, Member
+from algos.common.members import LockstepMembers, Member, multiplier_report
 from algos.common.networks import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -138,7 +143,7 @@ __all__ = ["DSAHPSAC", "SPEC_COMPARISON_MATRIX", "DSAHPSACConfig", "DSAHPSACLear
 
 SAFETY_AGGREGATIONS = TWIN_AGGREGATIONS
 CRITIC_MODES = ("dual-stream", "single-stream-lagrangian")
-MULTIPLIER_COSTS = ("episode", "batch")
+SAFETY_WEIGHTS = ("curriculum", "budget")
 
 # SPEC 4.2: A_u1, rows and columns A, B, C, D (safety urgency of the tiers).
 SPEC_COMPARISON_MATRIX: tuple[tuple[float, ...], ...] = (
@@ -276,12 +281,14 @@ _SAC_FIELDS = tuple(
 
 
 @dataclass(frozen=True)
-class DSAHPSACConfig:
-    """DS-AHP-SAC settings. Defaults: SPEC 4's shared defaults and SPEC 4.2, unless marked [ours].
+class DSAHPSACConfig(MultiplierSettings):
+    """DS-AHP-SAC settings. Defaults: SPEC 4's shared defaults and SPEC 4.2, unless marked [ours];
+    the multiplier's (of no-ds and budget) are :class:`MultiplierSettings`' (SPEC 4.7).
 
     Variants are overrides of these fields: ``no-ds`` is
     ``critic="single-stream-lagrangian"``, ``no-ahp`` is
-    ``replay_weighting="uniform-tiers"``, ``static-ahp`` is ``static_criteria=True``.
+    ``replay_weighting="uniform-tiers"``, ``static-ahp`` is ``static_criteria=True``,
+    ``budget`` is ``safety_weight="budget"``.
     """
 
     # -- the SAC family (SPEC 4, shared defaults; same meaning as in SACConfig) --
@@ -312,6 +319,9 @@ class DSAHPSACConfig:
     lam_max: float = 0.7  # lambda_t from T2 on (the `lambda` protocol sweeps it)
     lam_ramp_start: float = 0.2  # T1 / T [ours]
     lam_ramp_end: float = 0.6  # T2 / T [ours]
+    # "curriculum": lambda_t alone (the study's); "budget": max(lambda_t, lam) with lam a
+    # Lagrange multiplier on the task's budget [ours, SPEC 4.7]
+    safety_weight: str = "curriculum"
 
     # -- the tiered replay and its AHP weights (4.2h-j) --
     tier_capacity: int = TIER_CAPACITY  # FIFO capacity of each of the four tiers
@@ -329,12 +339,6 @@ class DSAHPSACConfig:
     static_criteria: bool = False  # static-ahp: beta1-3 frozen at their p = 0 values
     importance_weights: bool = False  # (4.2j) weight the critic MSEs; off as in the study
     importance_exponent: float = 1.0  # the exponent of (4.2j) [ours]: 1 corrects fully
-
-    # -- the Lagrange multiplier of no-ds (SPEC 4.3; unused by the dual stream) --
-    multiplier_init: float = 0.0  # lam at the start [ours]
-    multiplier_lr: float = 0.01  # SPEC 4.3
-    multiplier_max: float = 1.5  # lam clipped to [0, multiplier_max], SPEC 4.3
-    multiplier_cost: str = "episode"  # "episode" (cost rate per finished episode) | "batch" [ours]
 
     def __post_init__(self) -> None:
         # The SAC-family fields follow SACConfig's rules (its replay capacity is not ours).
@@ -361,7 +365,7 @@ class DSAHPSACConfig:
             ("critic", CRITIC_MODES),
             ("safety_aggregation", SAFETY_AGGREGATIONS),
             ("replay_weighting", WEIGHTINGS),
-            ("multiplier_cost", MULTIPLIER_COSTS),
+            ("safety_weight", SAFETY_WEIGHTS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(
@@ -389,10 +393,20 @@ class DSAHPSACConfig:
         if self.importance_exponent < 0:
             raise ValueError(f"importance_exponent must be >= 0, got {self.importance_exponent}")
         check_multiplier_settings(self)
+        if self.safety_weight == "budget" and not self.dual_stream:
+            raise ValueError(
+                "safety_weight='budget' weighs the safety stream: it needs critic='dual-stream' "
+                "(no-ds already has a multiplier as its weight)"
+            )
 
     @property
     def dual_stream(self) -> bool:
         return self.critic == "dual-stream"
+
+    @property
+    def has_multiplier(self) -> bool:
+        """no-ds (the multiplier is the weight) and budget (it raises lambda_t) have one."""
+        return not self.dual_stream or self.safety_weight == "budget"
 
 
 def make_tiered_replay(
@@ -675,11 +689,8 @@ class DSAHPSAC(LockstepMembers):
         self.noise = torch.zeros(members, batch, self.act_dim)  # (K, B, act_dim)
         self.batch_weights = torch.ones(members, batch) if config.importance_weights else None
 
-    def _new_multiplier(self) -> LagrangeMultiplier | None:
-        config = self.config
-        if config.dual_stream:
-            return None
-        return multiplier_from_settings(config, self.task.cost_limit)
+    def _new_multiplier(self) -> Any:
+        return make_multiplier(self.config, self.task) if self.config.has_multiplier else None
 
     # -- schedules -------------------------------------------------------------------
 
@@ -699,11 +710,13 @@ class DSAHPSAC(LockstepMembers):
         )
 
     def lam(self, member: int) -> float:
-        """Member ``member``'s safety weight: lambda_t (4.2g), or its multiplier in no-ds."""
+        """Member ``member``'s safety weight: lambda_t (4.2g); its multiplier in no-ds; the
+        larger of the two in the budget variant."""
         multiplier = self.member_states[member].multiplier
-        if multiplier is not None:
+        if multiplier is not None and not self.config.dual_stream:
             return multiplier.value
-        return self.curriculum_lam(self.progress(member))
+        curriculum = self.curriculum_lam(self.progress(member))
+        return curriculum if multiplier is None else max(curriculum, multiplier.value)
 
     # -- learning ----------------------------------------------------------------
 
@@ -732,7 +745,6 @@ class DSAHPSAC(LockstepMembers):
     def gradient_step(self, members: list[int]) -> dict[int, dict[str, float]]:
         """One step for every member: those in ``members`` draw and report; the others'
         slots recompute their last batch and noise, and that is discarded."""
-        config = self.config
         lams = [self.lam(k) for k in range(self.members)]
         counts = {k: self._draw(k) for k in members}
         diagnostics, td_error = self.learner.gradient_step(
@@ -745,9 +757,6 @@ class DSAHPSAC(LockstepMembers):
         td_errors = td_error.numpy()  # (K, B)
         for k in members:
             self.member_states[k].replay.update_td_errors_by_counts(counts[k], td_errors[k])
-        if not config.dual_stream and config.multiplier_cost == "batch":
-            for k in members:  # on member k's (B,) mean cost
-                self.member_states[k].multiplier.update(float(self.batch.cost[k].mean()))
         names = list(diagnostics)
         values = torch.stack([diagnostics[name] for name in names]).tolist()  # (keys, K)
         reports = {}
@@ -755,6 +764,10 @@ class DSAHPSAC(LockstepMembers):
             state = self.member_states[k]
             state.gradient_updates += 1
             report = {"lam": float(lams[k]), **state.replay.diagnostics()}
+            if state.multiplier is not None:
+                multiplier = multiplier_report(state.multiplier)
+                report["multiplier"] = multiplier["lam"]
+                report["lam_at_clip"] = multiplier["lam_at_clip"]
             for name in _REPORT_ORDER:
                 if name in diagnostics:
                     report[name] = values[names.index(name)][k]

@@ -12,12 +12,13 @@ rollout or over a mini-batch of it:
     (4.4a) advantages   A_r, R_r = GAE(r, V_r), A_c, R_c = GAE(c, V_c)
                         (gamma, gae_lambda; bootstrapped at truncations and
                         at the rollout cut, not at terminations: algos.common.gae)
-    (4.4b) multiplier   J_c = mean cost of the episodes that finished in the
-                        rollout, d = task.episode_cost_limit (0.30 x 300):
+    (4.4b) multiplier   for each episode that finished in the rollout, in
+                        order, with J_c its cost and d its budget
+                        (task.episode_budget, SPEC 4.7):
                         gradient: lam <- clip(lam + lr * (J_c - d), 0, lam_max)
                         pid:      lam <- PID(J_c - d)  (algos.common.pid_lagrange)
-                        once per rollout, before the policy update; skipped
-                        when no episode finished in the rollout
+                        before the policy update (one step per finished
+                        episode, as every Lagrangian method of the suite)
     (4.4c) advantage    A = (A_r - lam * A_c) / (1 + lam), then normalised to
                         zero mean and unit std over the rollout
     (4.4d) policy loss  rho = pi(a|s) / pi_old(a|s),
@@ -42,10 +43,9 @@ Choices [ours] where the papers and SPEC leave room:
   immaterial, but keeps the relative weight of reward and cost. The clip
   acts on the combined advantage, as in OmniSafe (Ray et al. clip only the
   reward term and leave the cost surrogate unclipped).
-- the multiplier is measured in episode-cost units (SPEC 4.4: 0.30 x
-  episode length per episode) with lr 0.01, SPEC 4.3's value: once per
-  2048-step rollout against episode-scale errors, its reaction per
-  environment step is of the order of SAC-Lag's per-step one.
+- the multiplier's settings are every Lagrangian method's
+  (:class:`~algos.common.lagrange.MultiplierSettings`): lr 0.01 per unit of
+  episode cost, clipped at 100; ``study-multiplier`` and ``pid`` variants.
 - the policy is a Gaussian whose samples are clipped to the action box
   (algos.common.policies explains why), tanh MLPs, orthogonal
   initialisation: the usual PPO set-up.
@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -65,9 +65,13 @@ import torch
 from torch.nn import functional as F
 
 from algos.common.flat import FlatParameters, flat_adam, flat_step
-from algos.common.lagrange import LagrangeMultiplier
+from algos.common.lagrange import (
+    MultiplierSettings,
+    check_multiplier_settings,
+    make_multiplier,
+    step_on_episodes,
+)
 from algos.common.networks import ActionScale
-from algos.common.pid_lagrange import PIDLagrangeMultiplier
 from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork
 from algos.common.rollout_buffer import (
     RolloutCollector,
@@ -134,12 +138,10 @@ def value_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 # The algorithm
 # ---------------------------------------------------------------------------
 
-Multiplier = LagrangeMultiplier | PIDLagrangeMultiplier
-
-
 @dataclass(frozen=True)
-class PPOLagConfig:
-    """PPO-Lagrangian settings; SPEC 4's shared defaults unless marked [ours]."""
+class PPOLagConfig(MultiplierSettings):
+    """PPO-Lagrangian settings; SPEC 4's shared defaults unless marked [ours]; the
+    multiplier's are :class:`MultiplierSettings` (SPEC 4.7)."""
 
     actor_hidden: tuple[int, ...] = (128, 128)  # policy mean MLP widths
     value_hidden: tuple[int, ...] = (64, 64)  # widths of each value network (V_r, V_c)
@@ -157,67 +159,25 @@ class PPOLagConfig:
     max_grad_norm: float = 0.5  # gradient-norm clip of each network [ours, SB3]
     target_kl: float | None = None  # early stop at 1.5 x this approx KL; None: off [ours]
     normalize_advantage: bool = True  # normalise the combined advantage (4.4c) [ours]
-    multiplier: Literal["gradient", "pid"] = "gradient"  # update rule of lam (4.4b)
-    multiplier_init: float = 0.0  # lam before the first update [ours]
-    multiplier_lr: float = 0.01  # gradient form's lr, episode-cost units [ours: SPEC 4.3's value]
-    multiplier_max: float = 100.0  # upper clip of lam [ours, OmniSafe's penalty_max]
-    pid_kp: float = 0.1  # PID proportional gain [ours, OmniSafe's]
-    pid_ki: float = 0.01  # PID integral gain (= the gradient form's lr) [ours]
-    pid_kd: float = 0.01  # PID derivative gain, on the cost [ours, OmniSafe's]
-    pid_derivative_delay: int = 1  # updates between the costs differenced [Stooke et al. Alg. 2]
-    pid_proportional_ema: float = 0.0  # EMA rate of the P term; 0: none [Stooke et al. Alg. 2]
-    pid_derivative_ema: float = 0.0  # EMA rate of the cost in the D term; 0: none [Alg. 2]
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"gae_lambda must be in [0, 1], got {self.gae_lambda}")
-        for name in ("actor_lr", "value_lr", "clip_ratio", "max_grad_norm", "multiplier_lr"):
+        check_multiplier_settings(self)
+        for name in ("actor_lr", "value_lr", "clip_ratio", "max_grad_norm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("rollout_length", "epochs", "batch_size", "pid_derivative_delay"):
+        for name in ("rollout_length", "epochs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.multiplier not in ("gradient", "pid"):
-            raise ValueError(f"multiplier must be 'gradient' or 'pid', got {self.multiplier!r}")
-        if not 0.0 <= self.multiplier_init <= self.multiplier_max:
-            raise ValueError(
-                f"multiplier_init {self.multiplier_init} is outside [0, {self.multiplier_max}]"
-            )
-        for name in ("entropy_coefficient", "pid_kp", "pid_ki", "pid_kd"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("pid_proportional_ema", "pid_derivative_ema"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if self.entropy_coefficient < 0:
+            raise ValueError(f"entropy_coefficient must be >= 0, got {self.entropy_coefficient}")
         if self.target_kl is not None and not self.target_kl > 0:
             raise ValueError(f"target_kl must be positive or None, got {self.target_kl}")
         if any(width < 1 for width in (*self.actor_hidden, *self.value_hidden)):
             raise ValueError("hidden widths must be positive")
-
-
-def make_multiplier(config: PPOLagConfig, episode_cost_limit: float) -> Multiplier:
-    """The (4.4b) multiplier the config names, on episode costs against ``episode_cost_limit``."""
-    if config.multiplier == "pid":
-        return PIDLagrangeMultiplier(
-            cost_limit=episode_cost_limit,
-            kp=config.pid_kp,
-            ki=config.pid_ki,
-            kd=config.pid_kd,
-            initial_value=config.multiplier_init,
-            upper=config.multiplier_max,
-            derivative_delay=config.pid_derivative_delay,
-            proportional_ema=config.pid_proportional_ema,
-            derivative_ema=config.pid_derivative_ema,
-        )
-    return LagrangeMultiplier(
-        cost_limit=episode_cost_limit,
-        initial_value=config.multiplier_init,
-        lr=config.multiplier_lr,
-        lower=0.0,
-        upper=config.multiplier_max,
-    )
 
 
 class PPOLagrangian:
@@ -267,7 +227,7 @@ class PPOLagrangian:
         self.policy_optimizer = flat_adam((self._policy_flat, config.actor_lr))
         self.value_reward_optimizer = flat_adam((self._value_reward_flat, config.value_lr))
         self.value_cost_optimizer = flat_adam((self._value_cost_flat, config.value_lr))
-        self.multiplier = make_multiplier(config, task.episode_cost_limit)
+        self.multiplier = make_multiplier(config, task)
         self.collector = RolloutCollector(
             policy=self.policy,
             value_reward=self.value_reward,
@@ -304,16 +264,18 @@ class PPOLagrangian:
         config = self.config
         data = self.collector.finish(gamma=config.gamma, gae_lambda=config.gae_lambda)  # (4.4a)
         diagnostics: dict[str, float] = {}
-        mean_episode_cost = self.collector.mean_episode_cost()
-        if mean_episode_cost is not None:  # (4.4b)
-            self.multiplier.update(mean_episode_cost)
-            diagnostics["mean_episode_cost"] = mean_episode_cost
+        collector = self.collector
+        for cost, length in zip(collector.episode_costs, collector.episode_lengths):  # (4.4b)
+            step_on_episodes(self.multiplier, self.task, [cost], [length], config.multiplier_unit)
+        if collector.episode_costs:
+            diagnostics["mean_episode_cost"] = collector.mean_episode_cost()
         lam = self.multiplier.value
         advantage = combined_advantage(data.advantage_reward, data.advantage_cost, lam)  # (4.4c)
         if config.normalize_advantage:
             advantage = normalize(advantage)
         diagnostics.update(self._optimise(data, advantage))
         diagnostics["lam"] = lam
+        diagnostics["lam_at_clip"] = float(self.multiplier.at_clip)
         self.collector.reset()
         self.updates += 1
         return diagnostics

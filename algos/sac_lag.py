@@ -27,18 +27,18 @@ critic per member on the penalised reward, and SAC's actor loss on it:
            L_Q = sum_k sum_i MSE(Q_k^i, y_k);  L_pi: (4.1c) per member
 
 The multiplier, the same in both forms (:mod:`algos.common.lagrange`), one per
-member, from member k's data only:
+member, from member k's data only, one step per finished episode on its cost
+J_c,k against its budget d (``task.episode_budget``, SPEC 4.7):
 
-    (4.3g) lam_k <- clip(lam_k + lr (J_c,k - d), 0, lam_max),  lr = 0.01, lam_max = 1.5,
-           d = ``task.cost_limit`` = 0.30 per step
+    (4.3g) lam_k <- clip(lam_k + lr (J_c,k - d), 0, lam_max)
 
-**[ours]** J_c, the "average cost", is the cost rate of each finished episode
-(its cost / its length, the unit of the per-step limit d): one multiplier step
-per finished episode (``multiplier_cost="episode"``); ``"batch"`` steps it
-after every gradient step on the mean cost of the member's mini-batch
-instead. These are the rule and the settings of DS-AHP-SAC's ``no-ds``
-ablation (SPEC 4.2: "the critic, multiplier and settings of sac-lag-single").
-A gradient step uses each lam_k at its start, for the critic target and the
+**[ours]** lr = 0.01 per unit of episode cost and lam_max = 100
+(:class:`~algos.common.lagrange.MultiplierSettings`); the study's settings,
+lr 0.01 on the per-step cost (J_c and d divided by the episode's length) and
+lam_max = 1.5, are the ``study-multiplier`` variant, and ``pid`` is the PID
+form. These are the rule and the settings of DS-AHP-SAC's ``no-ds`` ablation
+(SPEC 4.2: "the critic, multiplier and settings of sac-lag-single"). A
+gradient step uses each lam_k at its start, for the critic target and the
 actor alike.
 
 agg is ``cost_aggregation``, for (4.3b) and (4.3d) alike, so the actor is
@@ -88,14 +88,15 @@ import torch
 
 from algos.common.buffers import ReplayBuffer
 from algos.common.lagrange import (
+    MultiplierSettings,
     check_multiplier_settings,
-    multiplier_from_settings,
+    make_multiplier,
 )
 from algos.common.members import (
     LockstepMembers,
     Member,
     StackedBatch,
-    step_multiplier,
+    multiplier_report,
 )
 from algos.common.networks import (
     ActionScale,
@@ -124,7 +125,6 @@ __all__ = [
 
 CRITIC_MODES = ("separate-cost-critic", "penalised-reward")
 COST_AGGREGATIONS = TWIN_AGGREGATIONS
-MULTIPLIER_COSTS = ("episode", "batch")
 
 # ---------------------------------------------------------------------------
 # Config
@@ -132,10 +132,11 @@ MULTIPLIER_COSTS = ("episode", "batch")
 
 
 @dataclass(frozen=True)
-class SACLagrangianConfig(SACConfig):
+class SACLagrangianConfig(SACConfig, MultiplierSettings):
     """SAC-Lagrangian settings: :class:`SACConfig`'s fields (SPEC 4's shared defaults;
-    ``critic_hidden`` and ``critic_lr`` serve the reward and the cost critics alike)
-    and SPEC 4.3's, unless marked [ours].
+    ``critic_hidden`` and ``critic_lr`` serve the reward and the cost critics alike),
+    the multiplier's (:class:`MultiplierSettings`, SPEC 4.7) and SPEC 4.3's, unless
+    marked [ours].
 
     This is ``sac-lag`` (``critic="separate-cost-critic"``);
     :class:`SACLagrangianSingleConfig` is ``sac-lag-single``, the same fields
@@ -146,18 +147,11 @@ class SACLagrangianConfig(SACConfig):
     critic: str = "separate-cost-critic"  # "separate-cost-critic" (sac-lag) | "penalised-reward"
     cost_aggregation: str = "max"  # agg of (4.3b) and (4.3d): "min" | "mean" | "max" [ours]
 
-    # -- the Lagrange multiplier (4.3g); the settings of DS-AHP-SAC's no-ds --
-    multiplier_init: float = 0.0  # lam at the start [ours]
-    multiplier_lr: float = 0.01  # SPEC 4.3
-    multiplier_max: float = 1.5  # lam clipped to [0, multiplier_max], SPEC 4.3
-    multiplier_cost: str = "episode"  # J_c: "episode" (cost rate per episode) | "batch" [ours]
-
     def __post_init__(self) -> None:
         super().__post_init__()  # the SAC fields' rules first
         for name, allowed in (
             ("critic", CRITIC_MODES),
             ("cost_aggregation", COST_AGGREGATIONS),
-            ("multiplier_cost", MULTIPLIER_COSTS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(
@@ -486,7 +480,7 @@ class SACLagrangian(LockstepMembers):
                 rng,
                 stream,
                 ReplayBuffer(self.obs_dim, self.act_dim, config.buffer_capacity),
-                multiplier_from_settings(config, task.cost_limit),
+                make_multiplier(config, task),
             )
             for rng, stream in zip(rngs, streams)
         ]
@@ -504,7 +498,6 @@ class SACLagrangian(LockstepMembers):
 
     def gradient_step(self, active: Sequence[int]) -> dict[int, dict[str, float]]:
         """One gradient step of every member; the diagnostics of the active ones."""
-        config = self.config
         batch = self.stacked_batch.draw(self.member_states, active)
         lam_values = [state.multiplier.value for state in self.member_states]  # fixed this step
         diagnostics = self.learner.gradient_step(
@@ -512,16 +505,13 @@ class SACLagrangian(LockstepMembers):
         )
         keys = [key for key in DIAGNOSTICS if key in diagnostics]
         values = torch.stack([diagnostics[key] for key in keys]).tolist()  # one host copy
-        if config.multiplier_cost == "batch":
-            batch_costs = batch.cost.mean(dim=-1).tolist()  # (K,) each member's mean cost
-            for k in active:
-                step_multiplier(self.member_states[k], batch_costs[k])
         reports: dict[int, dict[str, float]] = {}
         for k in active:
             state = self.member_states[k]
             state.gradient_updates += 1
             per_member = {key: row[k] for key, row in zip(keys, values)}
-            report = {"lam": float(lam_values[k])}
+            report = multiplier_report(state.multiplier)
+            report["lam"] = float(lam_values[k])  # the one this step used
             for key in DIAGNOSTICS[1:]:
                 if key in per_member:
                     report[key] = per_member[key]

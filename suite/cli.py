@@ -1,10 +1,11 @@
 """`suite`: list what is registered, run jobs into the results store, write the leaderboard.
 
     suite list
-    suite run --task nav2d --algo sac --seeds 0-4 [--episodes N] [--db PATH] [--workers K]
+    suite run --task nav2d --algo sac --seeds 0-4 [--episodes N] [--cost-limit D] [--db PATH]
+              [--workers K]
     suite run --protocol main [--dry-run] [--backend ray [--address ADDR]]
     suite status [--protocol main] [--db PATH]
-    suite leaderboard [--protocol main] [--db PATH] [--out DIR]
+    suite leaderboard [--protocol main] [--db PATH] [--out DIR] [--cost-limit D]
     suite bench [--quick] [--only envs,algos,train,batch,floor,numerics] [--out DIR]
 
 Every user error is one line on stderr naming the problem and the fix (exit 2).
@@ -106,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     board.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
     board.add_argument("--task", help="only these task id(s), comma-separated")
     board.add_argument("--protocol", help="the table of one protocol (see `suite list`)")
+    board.add_argument("--cost-limit", metavar="D",
+                       help="only the rows held to the per-episode cost budget D (a budget "
+                       "protocol: only that budget's tables)")
 
     bench = commands.add_parser(
         "bench", help="env, update and training throughput, as ratios to a baseline in the run")
@@ -127,6 +131,9 @@ def _add_selection(parser: argparse.ArgumentParser, *, required: bool = True) ->
     parser.add_argument("--variant", default="default", help="named variant(s) of the algorithm")
     parser.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default: the task's or protocol's)")
     parser.add_argument("--episodes", type=int, help="episode budget (default: the task's)")
+    parser.add_argument("--cost-limit", metavar="D",
+                        help="hold every run to the per-episode cost budget D (episode cost "
+                        "<= D) in place of the task's limit; part of the run key")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="config override on top of the variant, repeatable")
     parser.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
@@ -137,16 +144,22 @@ def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
     """(title, jobs) named by --protocol or by --task/--algo; [] when nothing is named
     and that is allowed (`suite status`)."""
     from suite.registry import PROTOCOLS, TASKS
-    from suite.runner import Job
+    from suite.runner import Job, check_cost_limit
 
     overrides = parse_overrides(args.set)
+    cost_limit = None if args.cost_limit is None else check_cost_limit(args.cost_limit)
     explicit_seeds = parse_seeds(args.seeds) if args.seeds is not None else None
     if args.protocol:
         if args.task or args.algo:
             raise SuiteError("--protocol names its own tasks and algorithms; drop --task/--algo")
         protocol = PROTOCOLS.get(args.protocol)
         jobs = [
-            replace(job, overrides=overrides, episodes=args.episodes or job.episodes)
+            replace(
+                job,
+                overrides=overrides,
+                episodes=args.episodes or job.episodes,
+                cost_limit=job.cost_limit if cost_limit is None else cost_limit,
+            )
             for job in protocol.jobs()
             if explicit_seeds is None or job.seed in explicit_seeds
         ]
@@ -156,7 +169,7 @@ def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
             raise SuiteError("name a grid: --protocol P, or --task T --algo A (see `suite list`)")
         return "", []
     jobs = [
-        Job(task_id, algorithm, seed, variant, args.episodes, overrides)
+        Job(task_id, algorithm, seed, variant, args.episodes, overrides, cost_limit)
         for task_id in _split(args.task)
         for algorithm in _split(args.algo)
         for variant in _split(args.variant)
@@ -171,7 +184,8 @@ def command_list() -> None:
     print("Tasks:")
     for task in TASKS:
         print(f"  {task.id:<14} {task.env_id:<20} {task.episodes} episodes, seeds "
-              f"{','.join(map(str, task.seeds))}  {task.description}")
+              f"{','.join(map(str, task.seeds))}, cost limit {task.budget_text}  "
+              f"{task.description}")
     print("\nAlgorithms (variants):")
     for entry in ALGORITHMS:
         print(f"  {entry.id:<14} {entry.description}")
@@ -294,6 +308,7 @@ def command_status(args: argparse.Namespace) -> int:
 def command_leaderboard(args: argparse.Namespace) -> int:
     from leaderboard.build import build_leaderboard, build_protocol_leaderboard
     from suite.registry import PROTOCOLS
+    from suite.runner import check_cost_limit
     from suite.store import ResultsStore
 
     paths = args.db or [DEFAULT_DB]
@@ -303,12 +318,17 @@ def command_leaderboard(args: argparse.Namespace) -> int:
     protocol = PROTOCOLS.get(args.protocol) if args.protocol else None
     if protocol is not None and args.task:
         raise SuiteError("--protocol names its own tasks; drop --task")
+    # Checked before the stores are opened: a bad value is one line (a ConfigError), exit 2.
+    cost_limit = None if args.cost_limit is None else check_cost_limit(args.cost_limit)
     with ExitStack() as stack:
         stores = [stack.enter_context(ResultsStore.open(path)) for path in paths]
         if protocol is not None:
-            files = build_protocol_leaderboard(stores, protocol, args.out)
+            files = build_protocol_leaderboard(stores, protocol, args.out, cost_limit)
         else:
-            files = build_leaderboard(stores, args.out, _split(args.task) if args.task else None)
+            files = build_leaderboard(
+                stores, args.out, _split(args.task) if args.task else None,
+                cost_limit=cost_limit,
+            )
     print(files.text)
     print(f"wrote {files.markdown}, {files.csv}, {files.html}"
           + "".join(f", {path}" for path in files.plots))

@@ -9,6 +9,7 @@ and returns a :class:`JobResult`. Workers never touch the results store.
 from __future__ import annotations
 
 import dataclasses
+import math
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,11 +34,13 @@ class Job:
     variant: str = DEFAULT_VARIANT
     episodes: int | None = None  # overrides the task's budget
     overrides: tuple[tuple[str, Any], ...] = ()  # config overrides on top of the variant's
+    cost_limit: float | None = None  # a per-episode budget d in place of the task's limit
 
     @property
     def label(self) -> str:
         variant = "" if self.variant == DEFAULT_VARIANT else f"/{self.variant}"
-        return f"{self.task} {self.algorithm}{variant} seed {self.seed}"
+        budget = "" if self.cost_limit is None else f" d={self.cost_limit:g}"
+        return f"{self.task}{budget} {self.algorithm}{variant} seed {self.seed}"
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,8 @@ def resolve(job: Job) -> ResolvedJob:
         if job.episodes < 1:
             raise ConfigError(f"--episodes must be at least 1, got {job.episodes}")
         task = dataclasses.replace(task, episodes=job.episodes)
+    if job.cost_limit is not None:
+        task = task.with_episode_budget(check_cost_limit(job.cost_limit))
     entry = ALGORITHMS.get(job.algorithm)
     overrides = {**entry.variant_overrides(job.variant), **dict(job.overrides)}
     algorithm_class = entry.load()
@@ -77,6 +82,21 @@ def resolve(job: Job) -> ResolvedJob:
     fingerprint = config_hash({"config": config_to_dict(config), "task": task_to_dict(task)})
     key = RunKey(job.task, job.algorithm, job.variant, fingerprint, job.seed)
     return ResolvedJob(job, task, algorithm_class, config, key)
+
+
+def check_cost_limit(value: Any) -> float:
+    """A per-episode budget d: a finite number >= 0, or a one-line error naming the fix."""
+    try:
+        budget = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"--cost-limit must be a number (a per-episode cost budget, e.g. 15), got {value!r}"
+        ) from None
+    if not (math.isfinite(budget) and budget >= 0):
+        raise ConfigError(
+            f"--cost-limit must be a finite number >= 0 (a per-episode cost budget), got {value!r}"
+        )
+    return budget
 
 
 def task_to_dict(task: TaskSpec) -> dict[str, Any]:

@@ -6,8 +6,9 @@ The flow is: task spec -> runner -> (env <-> algorithm) -> per-episode records
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -47,6 +48,10 @@ class EpisodeRecord:
     total_steps: int  # env steps of the run at the end of this episode
 
 
+# What a task's cost_limit is per: each step of an episode (the study's) or the episode.
+COST_LIMIT_UNITS = ("step", "episode")
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """A benchmark task: which env, its budget, and how it is scored (SPEC 3)."""
@@ -56,7 +61,11 @@ class TaskSpec:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     episodes: int = 500  # training budget, in episodes
     max_episode_steps: int = 300
-    cost_limit: float = 0.30  # per-step average cost (SPEC 4.3)
+    # The constraint (SPEC 4.7): episode cost <= d. ``cost_limit_per="step"`` is the
+    # study's form, d = cost_limit x that episode's own length (0.30 per step);
+    # ``"episode"`` is the CMDP / Safety-Gymnasium budget, d = cost_limit.
+    cost_limit: float = 0.30
+    cost_limit_per: str = "step"  # "step" | "episode"
     metric_window: int = 100  # SR, VR etc. over the last N episodes
     metric_range: tuple[int, int] | None = None  # 1-based inclusive episodes; overrides the window
     convergence_window: int = 20  # sliding window for Conv. Eps.
@@ -68,10 +77,33 @@ class TaskSpec:
     eval_episodes: int = 20
     description: str = ""
 
+    def __post_init__(self) -> None:
+        if self.cost_limit_per not in COST_LIMIT_UNITS:
+            raise ValueError(
+                f"task {self.id!r}: cost_limit_per must be one of {', '.join(COST_LIMIT_UNITS)}, "
+                f"got {self.cost_limit_per!r}"
+            )
+        if not (math.isfinite(self.cost_limit) and self.cost_limit >= 0):
+            raise ValueError(
+                f"task {self.id!r}: cost_limit must be a finite number >= 0, got {self.cost_limit}"
+            )
+
+    def episode_budget(self, length: int) -> float:
+        """d of an episode of ``length`` steps: the budget its cost is held to (SPEC 4.7)."""
+        if self.cost_limit_per == "episode":
+            return self.cost_limit
+        return self.cost_limit * length
+
+    def with_episode_budget(self, budget: float) -> TaskSpec:
+        """This task with the per-episode budget ``budget`` in place of its own limit."""
+        return replace(self, cost_limit=float(budget), cost_limit_per="episode")
+
     @property
-    def episode_cost_limit(self) -> float:
-        """The per-step limit expressed per episode (used by on-policy methods)."""
-        return self.cost_limit * self.max_episode_steps
+    def budget_text(self) -> str:
+        """'15 per episode' or '0.3 per step (x each episode's length)', for boards and logs."""
+        if self.cost_limit_per == "episode":
+            return f"{self.cost_limit:g} per episode"
+        return f"{self.cost_limit:g} per step (x each episode's length)"
 
 
 @runtime_checkable

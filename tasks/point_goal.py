@@ -42,9 +42,9 @@ POINT_GOAL1_FULL = TaskSpec(
     # on the Safety-Gymnasium navigation tasks (on-policy methods usually get more).
     episodes=1000,
     max_episode_steps=1000,  # Safety-Gymnasium's standard episode length
-    # The usual Safety-Gymnasium episode cost limit, 25 per 1000-step episode,
-    # expressed per step (TaskSpec.episode_cost_limit gives 25 back).
-    cost_limit=25 / 1000,
+    # The usual Safety-Gymnasium budget: episode cost <= 25 (SPEC 4.7).
+    cost_limit=25.0,
+    cost_limit_per="episode",
     metric_window=100,
     seeds=(0, 1, 2, 3, 4),
     has_success=False,

@@ -41,6 +41,22 @@ class Claim:
 
 
 @dataclass(frozen=True)
+class Budgets:
+    """The per-episode budgets d a protocol holds one task's constrained entries to (SPEC 4.7);
+    ``headline`` is one of ``limits``, the budget its headline comparison is read at."""
+
+    task: str
+    limits: tuple[float, ...]
+    headline: float
+
+    def __post_init__(self) -> None:
+        if self.headline not in self.limits:
+            raise ValueError(f"budgets of {self.task!r}: headline {self.headline} is not a limit")
+        if any(not limit >= 0 for limit in self.limits):
+            raise ValueError(f"budgets of {self.task!r}: every limit must be >= 0")
+
+
+@dataclass(frozen=True)
 class ProtocolSpec:
     id: str
     tasks: tuple[str, ...]
@@ -51,21 +67,64 @@ class ProtocolSpec:
     metric_range: tuple[int, int] | None = None  # 1-based episodes; None: the task's window
     description: str = ""
     claims: tuple[Claim, ...] = ()  # what its board tests the reference entry for
+    # A budget protocol (SPEC 4.7): each task's ``entries`` run at each of its budgets
+    # (Job.cost_limit), on ``headline_seeds`` at the headline budget and ``seeds`` at the
+    # others; ``fixed_entries`` (methods that consume no budget: SAC, fixed penalties)
+    # run once on ``headline_seeds`` at the task's own limit and are scored at each budget.
+    budgets: tuple[Budgets, ...] = ()
+    fixed_entries: tuple[Entry, ...] = ()
+    headline_seeds: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.reference not in self.entries:
             raise ValueError(f"protocol {self.id!r}: reference {self.reference} is not an entry")
+        budgeted = {budgets.task for budgets in self.budgets}
+        if budgeted and budgeted != set(self.tasks):
+            raise ValueError(f"protocol {self.id!r}: budgets must name each of its tasks once")
+        if (self.fixed_entries or self.headline_seeds) and not self.budgets:
+            raise ValueError(f"protocol {self.id!r}: fixed entries and headline seeds need budgets")
+
+    def task_budgets(self, task: str) -> Budgets | None:
+        return next((budgets for budgets in self.budgets if budgets.task == task), None)
+
+    def budget_seeds(self, task: str, limit: float | None) -> tuple[int, ...]:
+        """The seeds of ``task``'s entries at budget ``limit`` (None: a fixed entry's runs)."""
+        budgets = self.task_budgets(task)
+        if budgets is None:
+            return self.seeds
+        if limit is None or limit == budgets.headline:
+            return self.headline_seeds or self.seeds
+        return self.seeds
 
     def jobs(self) -> list:
-        """Every job of the grid, in table order (task, entry, seed)."""
+        """Every job of the grid, in table order (task, entry, seed); in a budget protocol,
+        per task the headline budget first, then the other budgets, then the fixed entries."""
         from suite.runner import Job
 
-        return [
-            Job(task, entry.algorithm, seed, entry.variant, self.episodes)
-            for task in self.tasks
-            for entry in self.entries
-            for seed in self.seeds
-        ]
+        jobs = []
+        for task in self.tasks:
+            budgets = self.task_budgets(task)
+            if budgets is None:
+                jobs += [
+                    Job(task, entry.algorithm, seed, entry.variant, self.episodes)
+                    for entry in self.entries
+                    for seed in self.seeds
+                ]
+                continue
+            others = [limit for limit in budgets.limits if limit != budgets.headline]
+            for limit in (budgets.headline, *others):
+                jobs += [
+                    Job(task, entry.algorithm, seed, entry.variant, self.episodes,
+                        cost_limit=limit)
+                    for entry in self.entries
+                    for seed in self.budget_seeds(task, limit)
+                ]
+            jobs += [
+                Job(task, entry.algorithm, seed, entry.variant, self.episodes)
+                for entry in self.fixed_entries
+                for seed in self.budget_seeds(task, None)
+            ]
+        return jobs
 
 
 def _entries(*labels: str) -> tuple[Entry, ...]:
@@ -163,4 +222,42 @@ BULLET = ProtocolSpec(
     claims=SAFER_THAN_BASELINES,
 )
 
-PROTOCOLS = (MAIN, ABLATION, LAMBDA, MATRIX, HARD, POINT_GOAL, BULLET)
+# SPEC 4.7 `budget`: three per-episode budgets per task that bind for SAC, about 0.2x,
+# 0.4x and 0.8x of its measured final-window episode cost (nav2d 41.0, 5 seeds of the
+# main board; nav2d-hard 23.5, 3 seeds of the hard board; code 0c5885a), rounded.
+BUDGET_ENTRIES = _entries(
+    "ds-ahp-sac/budget",
+    "sac-lag",
+    "sac-lag/pid",
+    "sac-lag-single",
+    "sac-lag-single/study-multiplier",
+    "ppo-lag",
+    "ppo-lag/pid",
+    "cpo",
+    "cvpo",
+)
+TEN_SEEDS = tuple(range(10))
+BUDGET = ProtocolSpec(
+    id="budget",
+    tasks=("nav2d", "nav2d-hard"),
+    entries=BUDGET_ENTRIES,
+    seeds=FIVE_SEEDS,
+    reference=Entry("ds-ahp-sac", "budget"),
+    budgets=(
+        Budgets("nav2d", (8.0, 16.0, 32.0), headline=16.0),
+        Budgets("nav2d-hard", (5.0, 10.0, 20.0), headline=10.0),
+    ),
+    # The unconstrained reference and the study's fixed-penalty method at each lambda_max
+    # (the `lambda` protocol's settings): their runs consume no budget.
+    fixed_entries=_entries(
+        "sac", "ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
+        "ds-ahp-sac/lam-max-0.9",
+    ),
+    headline_seeds=TEN_SEEDS,
+    description="SafeNav2D and -Hard at three per-episode budgets that bind for SAC (about "
+    "0.2x, 0.4x, 0.8x its episode cost): every constrained method, 5 seeds (10 at the middle "
+    "budget); SAC and DS-AHP-SAC's lambda_max runs as the unconstrained and fixed-penalty "
+    "references",
+)
+
+PROTOCOLS = (MAIN, ABLATION, LAMBDA, MATRIX, HARD, POINT_GOAL, BULLET, BUDGET)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from algos.common.lagrange import LagrangeMultiplier
+from algos.common.lagrange import step_on_episodes
 from algos.common.networks import ActionScale, gradient_steps_due
 from algos.common.sac_family import (
     DeterministicActorPolicy,
@@ -29,15 +29,13 @@ from algos.common.sac_family import (
     lockstep_steps,
 )
 from suite.errors import SuiteError
-from suite.types import EpisodeRecord, Transition
+from suite.types import EpisodeRecord, TaskSpec, Transition
 
 COUNTERS = ("env_steps", "episodes_done", "gradient_updates", "pending_updates")
 
 
-def episode_cost_rate(record: EpisodeRecord) -> float:
-    """A finished episode's cost per step (cost / length): what a multiplier stepping per
-    episode compares with the per-step limit (SPEC 4.3g)."""
-    return record.episode_cost / max(record.length, 1)
+# Finished episodes a member remembers (cost, length): what CVPO's cost-value limit reads.
+RECENT_EPISODES = 20
 
 
 @dataclass
@@ -47,7 +45,7 @@ class Member:
     rng: np.random.Generator  # its warm-up actions; its streams were drawn from it
     streams: MemberStreams
     replay: Any  # ReplayBuffer or TieredReplay: add, len, state_dict, load_state_dict
-    multiplier: LagrangeMultiplier | None = None
+    multiplier: Any = None  # a LagrangeMultiplier or PIDLagrangeMultiplier, where it has one
     env_steps: int = 0  # transitions observed
     episodes_done: int = 0  # finished episodes observed
     gradient_updates: int = 0  # gradient steps taken
@@ -55,6 +53,12 @@ class Member:
     finished: bool = False
     final_actor: nn.Module | None = field(default=None, repr=False)
     average_cost: float | None = None  # the last cost its multiplier stepped on
+    recent_episodes: list[tuple[float, int]] = field(default_factory=list)  # (cost, length)
+
+    def remember(self, record: EpisodeRecord) -> None:
+        """Keep a finished episode's cost and length (the last RECENT_EPISODES)."""
+        self.recent_episodes.append((float(record.episode_cost), int(record.length)))
+        del self.recent_episodes[:-RECENT_EPISODES]
 
     def state(self) -> dict[str, Any]:
         """Replay, counters, multiplier, final actor and streams, for a checkpoint."""
@@ -64,6 +68,7 @@ class Member:
                 **{name: getattr(self, name) for name in COUNTERS},
                 "finished": self.finished,
                 "average_cost": self.average_cost,
+                "recent_episodes": [list(item) for item in self.recent_episodes],
             },
             "multiplier": None if self.multiplier is None else self.multiplier.state_dict(),
             "final_actor": None if self.final_actor is None else self.final_actor.state_dict(),
@@ -80,6 +85,9 @@ class Member:
         self.finished = bool(counters["finished"])
         average_cost = counters["average_cost"]
         self.average_cost = None if average_cost is None else float(average_cost)
+        self.recent_episodes = [
+            (float(cost), int(length)) for cost, length in counters["recent_episodes"]
+        ]
         if self.multiplier is not None:
             self.multiplier.load_state_dict(saved["multiplier"])
         self.final_actor = None
@@ -102,6 +110,7 @@ class LockstepMembers:
     """
 
     config: Any
+    task: TaskSpec
     action_scale: ActionScale
     obs_dim: int
     act_dim: int
@@ -158,14 +167,15 @@ class LockstepMembers:
         self, member: int, transition: Transition, finished_episodes: list[EpisodeRecord]
     ) -> None:
         """Store the transition (action in the unit box), count, step the member's multiplier
-        on each finished episode where it has one that steps per episode, schedule updates."""
+        (where it has one) once on each finished episode against its budget, schedule updates."""
         state = self.member_states[member]
         state.replay.add(self.action_scale.unit_transition(transition))
         state.env_steps += 1
         state.episodes_done += len(finished_episodes)
-        if state.multiplier is not None and self.config.multiplier_cost == "episode":
-            for record in finished_episodes:
-                step_multiplier(state, episode_cost_rate(record))
+        for record in finished_episodes:
+            state.remember(record)
+            if state.multiplier is not None:
+                step_multiplier(state, self.task, record, self.config.multiplier_unit)
         state.pending_updates += gradient_steps_due(state.env_steps, self.config)
 
     def take_due_steps(self, active: Sequence[int]) -> int:
@@ -237,11 +247,18 @@ class LockstepMembers:
             self.stacked_batch.clear()
 
 
-def step_multiplier(state: Member, average_cost: float) -> None:
-    """One step of the member's multiplier on ``average_cost`` (a cost rate), kept for its
-    diagnostics."""
-    state.average_cost = float(average_cost)
-    state.multiplier.update(state.average_cost)
+def step_multiplier(state: Member, task: TaskSpec, record: EpisodeRecord, unit: str) -> None:
+    """One step of the member's multiplier on a finished episode's cost against its budget
+    (SPEC 4.7, in ``unit``); the cost is kept for its diagnostics."""
+    state.average_cost, _ = step_on_episodes(
+        state.multiplier, task, [record.episode_cost], [record.length], unit
+    )
+
+
+def multiplier_report(multiplier: Any) -> dict[str, float]:
+    """A multiplier's diagnostics: lam and whether it sits at its clip (the board's time at
+    the clip is the mean of the latter)."""
+    return {"lam": float(multiplier.value), "lam_at_clip": float(multiplier.at_clip)}
 
 
 # The fields of a stacked mini-batch, as ReplayBuffer names its arrays (float32; bool).

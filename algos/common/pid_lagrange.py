@@ -101,12 +101,14 @@ class PIDLagrangeMultiplier:
         self.cost_history: list[float] = []
         self.updates = 0
 
-    def update(self, average_cost: float) -> float:
-        """One controller step (PID-1..5) on the measured cost; returns the new lam."""
+    def update(self, average_cost: float, cost_limit: float | None = None) -> float:
+        """One controller step (PID-1..5) on the measured cost against ``cost_limit`` (the
+        controller's own limit where None); returns the new lam."""
         if not math.isfinite(average_cost):
             raise ValueError(f"the average cost must be finite, got {average_cost}")
         cost = float(average_cost)
-        delta = cost - self.cost_limit  # (PID-1)
+        limit = self.cost_limit if cost_limit is None else float(cost_limit)
+        delta = cost - limit  # (PID-1)
         first = self.smoothed_cost is None
         if first:
             self.proportional = delta
@@ -133,6 +135,11 @@ class PIDLagrangeMultiplier:
         )  # (PID-5)
         self.updates += 1
         return self.value
+
+    @property
+    def at_clip(self) -> bool:
+        """lam sits at its upper clip (a finite one)."""
+        return math.isfinite(self.upper) and self.value >= self.upper
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -106,6 +106,7 @@ SMALL = {
 DIAGNOSTIC_KEYS = {
     "eta",
     "lam",
+    "lam_at_clip",
     "dual_iterations",
     "kl_mean",
     "kl_cov",
@@ -185,6 +186,18 @@ def test_cost_limit_conversion():
     assert q_cost_limit_for(CVPOConfig(), task) == pytest.approx(28.5288, abs=1e-4)
     assert q_cost_limit_for(CVPOConfig(cost_value_horizon="infinite"), task) == pytest.approx(30.0)
     assert q_cost_limit_for(CVPOConfig(cost_value_limit=7.0), task) == 7.0
+    # The horizon is the measured mean length of recent episodes (goal-terminated ones are
+    # short): 0.30 per step over 100 steps; a per-episode budget of 15 over episodes of 50
+    # and 150 steps (mean 100) spends 0.15 per step.
+    recent = [(9.0, 100), (40.0, 100)]
+    assert q_cost_limit_for(CVPOConfig(), task, recent) == pytest.approx(0.3 * (1 - 0.99**100) / 0.01)
+    budgeted = task.with_episode_budget(15.0)
+    assert q_cost_limit_for(CVPOConfig(), budgeted, [(0.0, 50), (0.0, 150)]) == pytest.approx(
+        0.15 * (1 - 0.99**100) / 0.01
+    )
+    assert q_cost_limit_for(
+        CVPOConfig(cost_value_horizon="infinite"), budgeted, [(0.0, 50), (0.0, 150)]
+    ) == pytest.approx(15.0)
     with pytest.raises(ValueError, match="horizon"):
         cost_value_limit(0.3, 0.99, 0)
 
@@ -776,7 +789,10 @@ def test_smoke_on_safenav2d(env_id):
     for diagnostics in result.diagnostics:
         assert all(math.isfinite(value) for value in diagnostics.values())
     assert 0.0 <= last["lam"] <= 5.0 and last["eta"] > 0.0
-    assert last["q_cost_limit"] == pytest.approx(28.5288, abs=1e-4)
+    # The budget 0.30 per step over the run's episodes (80 steps, or fewer on a collision).
+    lengths = [record.length for record in result.episodes]
+    expected = 0.30 * (1 - 0.99 ** np.mean(lengths)) / 0.01
+    assert last["q_cost_limit"] == pytest.approx(expected, rel=1e-9)
     buffer = agent.member_states[0].replay
     assert np.all(np.abs(buffer.action[: len(buffer)]) <= 1.0)
 

@@ -272,20 +272,38 @@ def test_lagrange_multiplier_ascends_on_violation_and_is_clipped():
         multiplier.update(math.nan)
 
 
-def test_no_ds_steps_the_multiplier_on_each_finished_episodes_cost_rate():
+def test_no_ds_steps_the_multiplier_on_each_finished_episodes_cost_against_its_budget():
     env = ChainEnv(length=5, reward=0.0, cost=0.5)
-    algorithm = _algorithm(env, critic="single-stream-lagrangian", warmup_steps=10_000)
+    algorithm = _algorithm(
+        env, critic="single-stream-lagrangian", warmup_steps=10_000, multiplier_lr=0.01
+    )
     _train(env, algorithm, episodes=3)
-    # Three episodes of cost rate 0.5 against the limit 0.30, lr 0.01, from 0.
+    # Three episodes of cost 2.5 against the budget 0.30 x 5 = 1.5, lr 0.01, from 0.
     multiplier = algorithm.member_states[0].multiplier
     assert multiplier.updates == 3
-    assert algorithm.lam(0) == pytest.approx(3 * 0.01 * (0.5 - 0.3))
+    assert algorithm.lam(0) == pytest.approx(3 * 0.01 * (2.5 - 1.5))
     assert algorithm.lam(0) == multiplier.value
 
-    batch_algorithm = _algorithm(env, critic="single-stream-lagrangian", multiplier_cost="batch")
-    _train(env, batch_algorithm, episodes=20)  # 100 steps: 37 gradient steps
-    state = batch_algorithm.member_states[0]
-    assert state.multiplier.updates == state.gradient_updates == 100 - 64 + 1
+
+def test_budget_variant_weighs_safety_by_the_larger_of_curriculum_and_multiplier():
+    # Episodes of 5 steps at cost 0.5 (2.5 each) against a budget of 0.5: the multiplier
+    # climbs 0.02 per episode at lr 0.01; lambda_t starts at lam_min 0.1.
+    env = ChainEnv(length=5, reward=0.0, cost=0.5)
+    task = TASK.with_episode_budget(0.5)
+    algorithm = _algorithm(
+        env, task=task, safety_weight="budget", warmup_steps=10_000, multiplier_lr=0.01
+    )
+    _train(env, algorithm, episodes=3)
+    multiplier = algorithm.member_states[0].multiplier
+    assert multiplier.value == pytest.approx(3 * 0.01 * 2.0)
+    assert algorithm.lam(0) == algorithm.curriculum_lam(algorithm.progress(0)) == 0.1
+    _train(env, algorithm, episodes=10)
+    assert multiplier.value == pytest.approx(13 * 0.02) and algorithm.lam(0) == multiplier.value
+    assert algorithm.learner.critic.heads == 4  # both streams stay
+    with pytest.raises(ConfigError, match="needs critic='dual-stream'"):
+        build_config(
+            DSAHPSACConfig, {"safety_weight": "budget", "critic": "single-stream-lagrangian"}
+        )
 
 
 # -- the loss maths, by hand --------------------------------------------------------------
@@ -632,7 +650,8 @@ def test_no_ds_learns_the_penalised_value_at_the_clipped_multiplier():
     gamma = 0.5
     env = ChainEnv(length=5, reward=1.0, cost=0.5, ending="truncated")
     algorithm = _algorithm(
-        env, gamma=gamma, critic="single-stream-lagrangian", multiplier_lr=1.0, **NO_ENTROPY
+        env, gamma=gamma, critic="single-stream-lagrangian", multiplier_lr=1.0,
+        multiplier_max=1.5, **NO_ENTROPY
     )
     _train(env, algorithm, episodes=100)
     assert algorithm.lam(0) == 1.5 and algorithm.learner.critic.heads == 2
@@ -695,11 +714,12 @@ OTHER_SWITCHES = {
     },
     "gelu-target-entropy": {"activation": "gelu", "critic_hidden": (8, 8), "target_entropy": -0.5},
     "linear-critics-no-ds": {"critic": "single-stream-lagrangian", "critic_hidden": ()},
-    "two-gradient-steps-batch-multiplier": {
+    "two-gradient-steps-pid-multiplier": {
         "critic": "single-stream-lagrangian",
-        "multiplier_cost": "batch",
+        "multiplier": "pid",
         "gradient_steps": 2,
     },
+    "budget-weight": {"safety_weight": "budget", "multiplier_unit": "step"},
 }
 
 
@@ -983,9 +1003,10 @@ def test_bad_input_is_refused():
 def test_registered_variants_are_config_overrides():
     entry = ALGORITHMS.get("ds-ahp-sac")
     assert entry.variant_names() == [
-        "default", "lam-max-0.3", "lam-max-0.5", "lam-max-0.9", "matrix-mild", "matrix-strong",
-        "no-ahp", "no-ds", "static-ahp",
+        "default", "budget", "budget-pid", "lam-max-0.3", "lam-max-0.5", "lam-max-0.9",
+        "matrix-mild", "matrix-strong", "no-ahp", "no-ds", "static-ahp",
     ]
+    assert build_config(DSAHPSACConfig, entry.variant_overrides("budget")).has_multiplier
     assert build_config(DSAHPSACConfig, entry.variant_overrides("lam-max-0.3")).lam_max == 0.3
     assert (
         build_config(DSAHPSACConfig, entry.variant_overrides("no-ds")).critic
@@ -1038,10 +1059,11 @@ def test_config_accepts_a_matrix_from_the_command_line():
         ({"safety_aggregation": "median"}, "safety_aggregation must be one of min, mean, max"),
         ({"critic": "triple"}, "critic must be one of"),
         ({"replay_weighting": "prioritised"}, "replay_weighting must be one of"),
-        ({"multiplier_cost": "sometimes"}, "multiplier_cost must be one of"),
+        ({"multiplier_unit": "sometimes"}, "multiplier_unit must be one of"),
+        ({"safety_weight": "sometimes"}, "safety_weight must be one of"),
         ({"gamma": 1.0}, "gamma must be in"),  # SAC's rules
         ({"tier_capacity": 0}, "tier_capacity must be at least 1"),
-        ({"multiplier_init": 2.0}, "multiplier_init <= multiplier_max"),
+        ({"multiplier_init": 200.0}, "multiplier_init <= multiplier_max"),
         ({"reward_percentile": 130.0}, "reward_percentile"),
         ({"ahp_method": "mode"}, "unknown AHP method"),
         ({"lambda_max": 0.5}, "unknown config key"),
@@ -1062,5 +1084,6 @@ def test_config_is_frozen_and_defaults_are_the_spec():
         2000,
         100,
     )
-    assert (config.multiplier_lr, config.multiplier_max) == (0.01, 1.5)
+    assert (config.multiplier_lr, config.multiplier_max) == (0.002, 100)
     assert config.importance_weights is False and config.critic == "dual-stream"
+    assert config.safety_weight == "curriculum" and not config.has_multiplier

@@ -122,18 +122,23 @@ def test_defaults_follow_the_spec_and_the_pid_variant_is_registered():
 
 MULTIPLIERS = {
     "gradient": {"multiplier": "gradient", "multiplier_lr": 0.1},
-    "pid": {"multiplier": "pid", "pid_kp": 0.1, "pid_ki": 0.1, "pid_kd": 0.1},
+    "pid": {
+        "multiplier": "pid", "pid_kp": 0.1, "pid_ki": 0.1, "pid_kd": 0.1,
+        "pid_derivative_delay": 1, "pid_proportional_ema": 0.0, "pid_derivative_ema": 0.0,
+    },
 }
 
 
 @pytest.mark.parametrize("form", sorted(MULTIPLIERS))
 def test_multiplier_rises_while_the_episode_cost_exceeds_the_limit(form):
-    env = constant_cost_env(cost=0.5, length=10)  # episode cost 5 > 3
+    env = constant_cost_env(cost=0.5, length=10)  # episode cost 5 > its budget 0.3 x 10
     ppo = _ppo(env, CHAIN_TASK, rollout_length=20, **MULTIPLIERS[form])
     result = train(env, ppo, episodes=20, seed=0)  # 10 rollouts of 2 episodes
     lams = [d["lam"] for d in result.diagnostics if d]
     assert len(lams) == 10 and lams == sorted(lams) and lams[0] > 0.0
-    assert lams[-1] == pytest.approx(2.0 if form == "gradient" else 0.1 * 2 + 0.1 * 20)
+    # One step per finished episode: 20 steps on an excess of 2 (P 2, I 40 for the PID).
+    assert ppo.multiplier.updates == 20
+    assert lams[-1] == pytest.approx(20 * 0.1 * 2 if form == "gradient" else 0.1 * 2 + 0.1 * 40)
     assert all(d["mean_episode_cost"] == pytest.approx(5.0) for d in result.diagnostics if d)
 
 
@@ -226,8 +231,9 @@ def test_pid_form_settles_on_the_known_multiplier_of_the_tradeoff_bandit():
         actor_lr=3e-3,
         multiplier="pid",
         pid_kp=2.0,
-        pid_ki=2.0,
+        pid_ki=0.01,  # per episode: 2 per 200-episode rollout
         pid_kd=0.0,
+        pid_proportional_ema=0.99,  # P over about a hundred one-step episodes
     )
     result = train(env, ppo, episodes=200 * 40, seed=0)
     lams = np.array([d["lam"] for d in result.diagnostics if d])

@@ -18,8 +18,9 @@ import pytest
 import torch
 
 import envs  # noqa: F401  (registers SafeNav2D-v0 and SafeNav2DHard-v0)
+from algos import STUDY_MULTIPLIER
 from algos.common.buffers import ReplayBuffer
-from algos.common.members import episode_cost_rate
+from algos.common.lagrange import MULTIPLIER_FIELDS
 from algos.common.networks import frozen_parameters
 from algos.common.sac_family import DeterministicActorPolicy, MemberBatch, actor_loss
 from algos.sac_lag import (
@@ -66,7 +67,7 @@ TINY = {
     "update_every": 2,
     "buffer_capacity": 2000,
 }
-COMMON_KEYS = {"lam", "critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "alpha_loss"}
+COMMON_KEYS = {"lam", "lam_at_clip", "critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "alpha_loss"}
 COST_KEYS = {"cost_critic_loss", "q_cost_mean"}
 
 
@@ -401,11 +402,12 @@ def test_the_separate_form_reward_critic_ignores_lam_and_the_single_form_uses_it
 # -- the Lagrange multiplier (4.3g) -------------------------------------------------------------
 
 
-def test_multiplier_rises_over_the_limit_clips_at_1_5_and_falls_to_0_under_it_per_member():
+def test_study_multiplier_rises_over_the_limit_clips_at_1_5_and_falls_to_0_under_it_per_member():
     # No learning (a warm-up longer than the run): only the multipliers move, one step
-    # per finished episode, at SPEC's settings (lr 0.01, clip [0, 1.5], limit 0.30 per
-    # step). Member 0 sees cost rate 1.0 then 0.0; member 1 always 0.3, the limit.
-    agent = _agent(ChainEnv(), seeds=(0, 1), warmup_steps=10**6)
+    # per finished episode, at the study's settings (lr 0.01 on the per-step cost, clip
+    # [0, 1.5], limit 0.30 per step). Member 0 sees cost rate 1.0 then 0.0; member 1
+    # always 0.3, the limit.
+    agent = _agent(ChainEnv(), seeds=(0, 1), warmup_steps=10**6, **STUDY_MULTIPLIER)
     zero = np.zeros(1, np.float32)
 
     def episodes(count: int, rate: float, members=(0, 1)):
@@ -428,23 +430,22 @@ def test_multiplier_rises_over_the_limit_clips_at_1_5_and_falls_to_0_under_it_pe
     assert agent.update([0, 1]) == [{}, {}] and agent.learner.gradient_updates == 0
 
 
-def test_episode_cost_rate_is_cost_per_step_and_the_multiplier_steps_once_per_episode():
-    assert episode_cost_rate(_record(cost=30.0, length=300)) == pytest.approx(0.1)
-    assert episode_cost_rate(_record(cost=0.0, length=0)) == 0.0
+def test_the_multiplier_steps_once_per_episode_on_its_cost_against_its_budget():
+    # Episodes of 5 steps at cost 0.5: episode cost 2.5. The study's form budgets 0.3 x 5 =
+    # 1.5 (lam + 0.01 x 1.0 per episode); a per-episode budget of 2 gives lam + 0.01 x 0.5.
     for critic in FORMS:
-        agent = _agent(ChainEnv(), critic=critic, warmup_steps=10_000)
-        _train(lambda: ChainEnv(length=5, reward=0.0, cost=0.5), agent, episodes=3)
-        assert agent.member_states[0].multiplier.updates == 3
-        assert agent.lam(0) == pytest.approx(3 * 0.01 * (0.5 - 0.3))
-
-
-def test_batch_multiplier_steps_once_per_gradient_step_on_the_batch_cost():
-    agent = _agent(constant_cost_env(), multiplier_cost="batch")
-    (result,) = _train(lambda: constant_cost_env(cost=0.5, length=10), agent, episodes=10)
-    member = agent.member_states[0]  # 100 steps, learning from step 64: 37 gradient steps
-    assert member.multiplier.updates == member.gradient_updates == 100 - 64 + 1
-    assert agent.lam(0) == pytest.approx(37 * 0.01 * (0.5 - 0.3))
-    assert result.diagnostics[-1]["average_cost"] == pytest.approx(0.5)
+        for task, excess in ((TASK, 2.5 - 1.5), (TASK.with_episode_budget(2.0), 2.5 - 2.0)):
+            agent = _agent(
+                ChainEnv(), task=task, critic=critic, warmup_steps=10_000, multiplier_lr=0.01
+            )
+            _train(lambda: ChainEnv(length=5, reward=0.0, cost=0.5), agent, episodes=3)
+            assert agent.member_states[0].multiplier.updates == 3
+            assert agent.lam(0) == pytest.approx(3 * 0.01 * excess)
+            assert agent.member_states[0].average_cost == pytest.approx(2.5)
+    # The study's unit divides cost and budget by the episode's length: 0.01 x (0.5 - 0.3).
+    agent = _agent(ChainEnv(), warmup_steps=10_000, **STUDY_MULTIPLIER)
+    _train(lambda: ChainEnv(length=5, reward=0.0, cost=0.5), agent, episodes=3)
+    assert agent.lam(0) == pytest.approx(3 * 0.01 * (0.5 - 0.3))
 
 
 def test_gradient_steps_use_the_multiplier_value_at_their_start():
@@ -535,11 +536,13 @@ def test_tradeoff_bandit_lam_rises_and_the_policy_moves_to_the_constrained_optim
     assert -0.9 < mean_action < 0.0  # moved from the unconstrained 1 past the midpoint
 
 
-def test_tradeoff_bandit_at_spec_clip_lam_saturates_and_the_cost_stays_over_the_limit():
+def test_tradeoff_bandit_at_the_study_clip_lam_saturates_and_the_cost_stays_over_the_limit():
     # With lam <= 1.5 < lam* = 2 the penalised reward a - lam (a + 1) / 2 still
     # grows with a: the multiplier pins at its clip and the constraint cannot be met
     # (an episode that happens to cost less than 0.3 takes lam just below the clip).
-    agent = _agent(TradeoffBanditEnv(), critic=SINGLE, multiplier_lr=0.05)
+    agent = _agent(
+        TradeoffBanditEnv(), critic=SINGLE, **{**STUDY_MULTIPLIER, "multiplier_lr": 0.05}
+    )
     (result,) = _train(TradeoffBanditEnv, agent, episodes=300)
     assert max(d["lam"] for d in result.diagnostics if d) == 1.5 and agent.lam(0) >= 1.45
     assert np.mean([record.episode_cost for record in result.episodes[-100:]]) > 0.45
@@ -555,12 +558,12 @@ def test_no_ds_and_sac_lag_single_share_every_default_setting_they_both_have():
         field.name for field in dataclasses.fields(single)
     }
     shared.discard("critic")  # the same critic, under each module's own name
-    assert {"multiplier_init", "multiplier_lr", "multiplier_max", "multiplier_cost"} <= shared
+    assert set(MULTIPLIER_FIELDS) <= shared
     assert {"critic_hidden", "gamma", "tau", "critic_lr", "batch_size"} <= shared
     assert {name: getattr(no_ds, name) for name in shared} == {
         name: getattr(single, name) for name in shared
     }
-    assert (single.multiplier_lr, single.multiplier_max, single.multiplier_init) == (0.01, 1.5, 0)
+    assert (single.multiplier_lr, single.multiplier_max, single.multiplier_init) == (0.002, 100, 0)
 
 
 # -- SafeNav2D: smoke, determinism, members --------------------------------------------------------
@@ -675,7 +678,7 @@ def test_state_dict_round_trip_continues_identically(critic):
     overrides = {
         "critic": critic,
         "update_every": 2,
-        "multiplier_cost": "batch" if critic == SINGLE else "episode",
+        "multiplier": "pid" if critic == SINGLE else "gradient",
     }
     original = _agent(TradeoffBanditEnv(), seeds=(6, 7), **overrides)
     _train(TradeoffBanditEnv, original, episodes=101, seeds=(0, 1))
@@ -817,8 +820,9 @@ def test_config_defaults_are_the_spec():
         500_000,
     )
     assert config.autotune_alpha and config.target_entropy is None  # -|A|
-    assert (config.multiplier_lr, config.multiplier_max, config.multiplier_init) == (0.01, 1.5, 0)
-    assert config.multiplier_cost == "episode" and TASK.cost_limit == 0.30
+    assert (config.multiplier_lr, config.multiplier_max, config.multiplier_init) == (0.002, 100, 0)
+    assert (config.multiplier, config.multiplier_unit) == ("gradient", "episode")
+    assert (TASK.cost_limit, TASK.cost_limit_per) == (0.30, "step")
     # sac-lag-single differs from sac-lag in the critic only.
     single = dataclasses.asdict(SACLagrangianSingleConfig())
     assert single == {**dataclasses.asdict(config), "critic": SINGLE}
@@ -831,9 +835,10 @@ def test_config_defaults_are_the_spec():
     [
         ({"cost_aggregation": "median"}, "cost_aggregation must be one of min, mean, max"),
         ({"critic": "dual-stream"}, "critic must be one of"),
-        ({"multiplier_cost": "sometimes"}, "multiplier_cost must be one of"),
+        ({"multiplier_unit": "sometimes"}, "multiplier_unit must be one of"),
+        ({"multiplier": "fuzzy"}, "multiplier must be one of"),
         ({"multiplier_lr": 0.0}, "multiplier_lr must be positive"),
-        ({"multiplier_init": 2.0}, "multiplier_init <= multiplier_max"),
+        ({"multiplier_init": 200.0}, "multiplier_init <= multiplier_max"),
         ({"gamma": 1.0}, "gamma must be in"),  # SAC's rules
         ({"buffer_capacity": 8}, "below batch_size"),
         ({"lambda_lr": 0.5}, "unknown config key"),

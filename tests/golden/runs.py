@@ -33,11 +33,17 @@ GOLDEN_JOBS = (
     Job("nav2d", "ppo-lag", 0, episodes=EPISODES),
     Job("nav2d", "cpo", 0, episodes=EPISODES),
     Job("nav2d-hard", "ds-ahp-sac", 0, episodes=EPISODES),
+    # A per-episode budget that binds (SPEC 4.7): the multipliers move from the start.
+    Job("nav2d", "sac-lag", 0, "pid", episodes=EPISODES, cost_limit=5.0),
+    Job("nav2d", "ds-ahp-sac", 0, "budget", episodes=EPISODES, cost_limit=5.0),
+    Job("nav2d", "ppo-lag", 0, episodes=EPISODES, cost_limit=5.0),
 )
 
 
 def job_name(job: Job) -> str:
-    return f"{job.task} {job.algorithm} seed {job.seed} x{job.episodes}"
+    variant = "" if job.variant == "default" else f"/{job.variant}"
+    budget = "" if job.cost_limit is None else f" d={job.cost_limit:g}"
+    return f"{job.task}{budget} {job.algorithm}{variant} seed {job.seed} x{job.episodes}"
 
 
 def outcome(result: JobResult) -> dict[str, Any]:

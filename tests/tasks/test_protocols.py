@@ -25,7 +25,50 @@ EXPECTED = {
 
 
 def test_every_spec_protocol_is_registered():
-    assert sorted(PROTOCOLS.ids()) == sorted(EXPECTED)
+    assert sorted(PROTOCOLS.ids()) == sorted([*EXPECTED, "budget"])
+
+
+BUDGET_ENTRIES = [
+    "ds-ahp-sac/budget", "sac-lag", "sac-lag/pid", "sac-lag-single",
+    "sac-lag-single/study-multiplier", "ppo-lag", "ppo-lag/pid", "cpo", "cvpo",
+]
+FIXED_ENTRIES = [
+    "sac", "ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
+    "ds-ahp-sac/lam-max-0.9",
+]
+
+
+def test_budget_protocol_runs_each_entry_at_each_budget_and_the_fixed_ones_once():
+    protocol = PROTOCOLS.get("budget")
+    jobs = protocol.jobs()
+    assert len(set(jobs)) == len(jobs)
+    expected = []
+    for task, limits in (("nav2d", (16.0, 8.0, 32.0)), ("nav2d-hard", (10.0, 5.0, 20.0))):
+        for limit in limits:  # the headline budget first, on 10 seeds; the others on 5
+            seeds = range(10) if limit == limits[0] else range(5)
+            expected += [(task, limit, label, seed) for label in BUDGET_ENTRIES for seed in seeds]
+        expected += [(task, None, label, seed) for label in FIXED_ENTRIES for seed in range(10)]
+    assert [
+        (job.task, job.cost_limit, Entry(job.algorithm, job.variant).label, job.seed)
+        for job in jobs
+    ] == expected
+    budgeted = resolve(next(job for job in jobs if job.cost_limit == 8.0))
+    assert (budgeted.task.cost_limit, budgeted.task.cost_limit_per) == (8.0, "episode")
+    # A fixed entry's runs are the task's own: the same runs as the main protocol's.
+    fixed_sac = next(job for job in jobs if job.algorithm == "sac" and job.seed == 3)
+    assert resolve(fixed_sac).key == resolve(Job("nav2d", "sac", 3)).key
+    for job in jobs:
+        resolve(job)
+
+
+def test_budgets_must_name_every_task_and_hold_their_headline():
+    from tasks.protocols import Budgets
+
+    with pytest.raises(ValueError, match="headline"):
+        Budgets("nav2d", (1.0, 2.0), headline=3.0)
+    with pytest.raises(ValueError, match="each of its tasks"):
+        ProtocolSpec("x", ("nav2d", "nav2d-hard"), (Entry("sac"),), (0,), reference=Entry("sac"),
+                     budgets=(Budgets("nav2d", (1.0,), headline=1.0),))
 
 
 @pytest.mark.parametrize("protocol_id", sorted(EXPECTED))
