@@ -1,9 +1,11 @@
 """Build the leaderboard files from results stores: every run, or one protocol's.
 
 Both write into ``out_dir``: ``leaderboard.md`` (linking the PNGs),
-``leaderboard.csv``, ``runs.csv`` (one line per run: the per-seed values), the PNGs (learning curves and headline bar charts per
-task, training diagnostics per row) and ``index.html``, one self-contained
-page with all of it.
+``leaderboard.csv``, ``runs.csv`` (one line per run: the per-seed values), the
+PNGs (learning curves and headline bar charts per task and budget, a Pareto
+figure of cost against reward per task, training diagnostics per row) and
+``index.html``, one self-contained page with all of it. Both read rows per
+(task, budget): only rows held to the same budget are compared (SPEC 4.7).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 from leaderboard.aggregate import LeaderboardRow, collect, row_statistics
 from leaderboard.diagnostics import diagnostic_plots
 from leaderboard.html import html_page
+from leaderboard.pareto import pareto_figures
 from leaderboard.plots import task_figures
 from leaderboard.protocol import format_seeds, select_protocol_runs
 from leaderboard.render import csv_table, markdown_tables, runs_csv, task_sections
@@ -41,24 +44,34 @@ def build_leaderboard(
     tasks: list[str] | None = None,
     *,
     reference: str | None = DEFAULT_REFERENCE,
+    cost_limit: float | None = None,
 ) -> LeaderboardFiles:
-    """Every finished run of the stores, one row per (task, algorithm, variant, config hash).
+    """Every finished run of the stores, one row per (task, budget, algorithm, variant,
+    config hash).
 
-    ``reference`` ('ds-ahp-sac', 'algorithm/variant') is the row of each task
-    the p-values compare against; a task without exactly one such row has none.
+    ``reference`` ('ds-ahp-sac', 'algorithm/variant') is the row of each task and
+    budget the p-values compare against; a group without exactly one such row has
+    none. ``cost_limit`` keeps only the rows held to that per-episode budget.
     """
     stores = _store_list(stores)
-    rows = collect(stores, tasks, reference)
+    rows = collect(stores, tasks, reference, cost_limit)
     if not rows:
         raise SuiteError(
             f"no finished runs in {', '.join(str(store.path) for store in stores)}"
             + (f" for task(s) {', '.join(tasks)}" if tasks else "")
-            + "; run `suite run --task nav2d --algo sac` first, or pass --db"
+            + (f" held to a per-episode budget of {cost_limit:g}" if cost_limit is not None else "")
+            + "; run `suite run --task nav2d --algo sac"
+            + (f" --cost-limit {cost_limit:g}" if cost_limit is not None else "")
+            + "` first, or pass --db"
         )
     intro = [
-        "Every finished run in the results store(s), one row per task, algorithm, variant and "
-        "configuration"
-        + (f"; p-values against {reference} where a task has it." if reference else ".")
+        "Every finished run in the results store(s), one row per task, budget, algorithm, "
+        "variant and configuration"
+        + (
+            f"; p-values against {reference} where a task has it at that budget, "
+            "Holm-adjusted over the comparisons at that budget."
+            if reference else "."
+        ),
     ]
     return _write(Path(out_dir), "Leaderboard", intro, rows, coverage=None)
 
@@ -67,25 +80,31 @@ def build_protocol_leaderboard(
     stores: ResultsStore | Sequence[ResultsStore],
     protocol: ProtocolSpec | str,
     out_dir: str | Path,
+    cost_limit: float | None = None,
 ) -> LeaderboardFiles:
     """The table of one protocol (SPEC 5; a ProtocolSpec or its id): exactly its runs,
-    one row per (task, entry) in protocol order, scored over its metric range if it has one.
+    one row per (task, budget, entry) in protocol order, scored over its metric range if
+    it has one. ``cost_limit``: only that per-episode budget's rows.
 
     A protocol only partly run is still written; its page says how many of its
     runs are finished and which are missing.
     """
     if isinstance(protocol, str):
         protocol = PROTOCOLS.get(protocol)
-    selection = select_protocol_runs(_store_list(stores), protocol)
+    selection = select_protocol_runs(_store_list(stores), protocol, cost_limit)
     budget = f"{protocol.episodes} episodes" if protocol.episodes else "each task's episode budget"
     intro = [
         protocol.description,
         (
             f"Entries: {', '.join(entry.label for entry in protocol.entries)}; "
             f"seeds {format_seeds(protocol.seeds)}; {budget}; "
-            f"p-values against {protocol.reference.label}."
+            f"p-values against {protocol.reference.label}"
+            + (" at each budget" if protocol.budgets else "")
+            + ", Holm-adjusted over its comparisons."
         ),
     ]
+    if protocol.budgets:
+        intro.append(_budgets_intro(protocol))
     return _write(
         Path(out_dir),
         f"Protocol {protocol.id}",
@@ -113,6 +132,8 @@ def _write(
     # Bootstrap and Welch once; the Markdown, CSV, HTML and bar charts all read these.
     statistics = row_statistics(rows)
     figures = task_figures(rows, statistics, out_dir)
+    for anchor, path in pareto_figures(rows, out_dir).items():
+        figures.setdefault(anchor, []).append(path)
     task_plots = [path for paths in figures.values() for path in paths]
     diagnostics = diagnostic_plots(rows, out_dir)
     blocks = [f"# {title}", *intro]
@@ -142,6 +163,29 @@ def _write(
         encoding="utf-8",
     )
     return LeaderboardFiles(markdown_path, csv_path, task_plots + diagnostics, text, html_path)
+
+
+def _budgets_intro(protocol: ProtocolSpec) -> str:
+    """'Budgets (episode cost <= d): nav2d 8, 16 (headline, seeds 0-9), 32; ...'."""
+    parts = []
+    for budgets in protocol.budgets:
+        limits = ", ".join(
+            f"{limit:g}"
+            + (f" (headline, seeds {format_seeds(protocol.budget_seeds(budgets.task, limit))})"
+               if limit == budgets.headline else "")
+            for limit in sorted(budgets.limits)
+        )
+        parts.append(f"{budgets.task} {limits}")
+    text = (
+        f"Budgets (episode cost ≤ d per episode): {'; '.join(parts)}; other budgets seeds "
+        f"{format_seeds(protocol.seeds)}."
+    )
+    if protocol.fixed_entries:
+        text += (
+            f" Fixed entries ({', '.join(entry.label for entry in protocol.fixed_entries)}) "
+            "run once at each task's own limit and are scored at every budget, marked (fixed)."
+        )
+    return text
 
 
 def _store_list(stores: ResultsStore | Sequence[ResultsStore]) -> list[ResultsStore]:

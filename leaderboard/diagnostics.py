@@ -3,7 +3,8 @@
 The runner stores, per episode, the mean of every value an algorithm's
 ``update()`` returned. Here they are grouped into families by name, and each
 leaderboard row with any of them gets one figure: a panel per family, each
-series the mean over the row's seeds against episodes.
+series the mean over the row's seeds against episodes. A fixed entry's runs,
+shown at every budget of a budget protocol, get one figure, not one per budget.
 """
 
 from __future__ import annotations
@@ -13,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from leaderboard.aggregate import LeaderboardRow, display_names
+from leaderboard.aggregate import FIXED_MARK, LeaderboardRow, display_names, entry_label
 from leaderboard.plots import pyplot
 
 # (family title, regular expression over diagnostic names), in panel order.
 FAMILIES = (
     ("AHP sampling weight W per tier", re.compile(r"^W_[A-D]$")),
     ("safety weight / multiplier lambda", re.compile(r"^lam$")),
+    ("fraction of updates with lambda at its clip", re.compile(r"^lam_at_clip$")),
     ("criteria weights beta", re.compile(r"^beta[123]$")),
     ("tier sizes", re.compile(r"^size_[A-D]$")),
     ("TD-error EMA per tier", re.compile(r"^td_ema_[A-D]$")),
@@ -47,7 +49,15 @@ def diagnostic_plots(rows: list[LeaderboardRow], out_dir: Path) -> list[Path]:
     plt = pyplot()
     names = display_names(rows)
     paths = []
+    fixed_done = set()
     for row in rows:
+        if row.fixed:
+            # The same runs at each budget: one figure, named by the entry alone.
+            identity = (row.key.task, row.key.algorithm, row.key.variant, row.key.config_hash)
+            if identity in fixed_done:
+                continue
+            fixed_done.add(identity)
+            names[row.key] = entry_label(row.key) + FIXED_MARK
         series = seed_mean_series(row)
         panels = [
             (title, sorted(name for name in series if pattern.match(name)))

@@ -1,8 +1,10 @@
 """What a board's runs show, in sentences computed from its rows (never written by hand).
 
-Two parts. The settings the runs were made under (budget in episodes and env
-steps, the cost limit, the seeds, the code version), read from the runs
-themselves. Then, for a protocol that states the study's claims
+Per group (a task at one budget), three parts. The settings the runs were
+made under (budget in episodes and env steps, the cost budget, the seeds, the
+code version), read from the runs themselves. The budget: each row's mean
+episode cost against it, whether it binds at all, and which rows keep it
+(feasible seeds) at what SR / return. Then, for a protocol that states the study's claims
 (``tasks.protocols.Claim``), each claim tested against every other row of
 its task with Welch's test, Holm-corrected over the comparisons of one
 claim: it *holds* against a row where the reference is better at the
@@ -17,9 +19,10 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from leaderboard.aggregate import SPURIOUS_MARK, LeaderboardRow, display_names
+from leaderboard.aggregate import SPURIOUS_MARK, LeaderboardRow, group_names
+from leaderboard.budget_tables import feasible_cell, feasible_ranking
 from leaderboard.protocol import format_seeds
-from leaderboard.stats import welch_t_test
+from leaderboard.stats import holm, welch_t_test
 from tasks.protocols import Claim
 
 ALPHA = 0.05  # the family-wise level of one claim's comparisons (Holm)
@@ -39,24 +42,28 @@ class Comparison:
     other_mean: float
     p_value: float  # raw; NaN where Welch's test is degenerate or a side has < 2 seeds
     verdict: str  # 'holds', 'reversed', 'not shown'
+    p_holm: float = math.nan  # Holm-adjusted over the claim's comparisons, as the tables show
 
 
 def settings_sentence(rows: Sequence[LeaderboardRow]) -> str:
-    """The budget, cost limit, seeds and code of one task's runs, read from the runs."""
+    """The budget, cost budget, seeds and code of one group's runs, read from the runs."""
     task = rows[0].task
     runs = [score for row in rows for score in row.runs]
     budgets = sorted({score.run.episodes_budget for score in runs}) or [task.episodes]
     seeds = sorted({score.run.key.seed for score in runs})
     steps = [score.episodes[-1].total_steps for score in runs if score.episodes]
     versions = sorted({score.run.code_version for score in runs})
-    per_episode = task.cost_limit * task.max_episode_steps
+    cost_budget = f"cost budget {task.budget_text}"
+    if task.cost_limit_per == "step":
+        full = task.episode_budget(task.max_episode_steps)
+        cost_budget += f", {full:g} for a full-length episode"
     parts = [
         f"Settings: {' / '.join(map(str, budgets))} episodes of at most "
         f"{task.max_episode_steps} steps per run (at most "
         f"{max(budgets) * task.max_episode_steps:,} env steps"
         + (f"; {_mean(steps):,.0f} taken on average" if steps else "")
         + ")",
-        f"cost limit {task.cost_limit:g} per step ({per_episode:g} per full-length episode)",
+        cost_budget,
     ]
     if seeds:
         parts.append(f"seeds {format_seeds(tuple(seeds))}")
@@ -66,26 +73,62 @@ def settings_sentence(rows: Sequence[LeaderboardRow]) -> str:
 
 
 def budget_sentence(rows: Sequence[LeaderboardRow]) -> str | None:
-    """Which rows keep the task's cost limit on average (mean cost rate over seeds), and
-    whether the limit binds at all: where every row is under it, no constraint is active."""
-    task = rows[0].task
-    names = display_names(list(rows))
-    rates = {names[row.key]: row.summary("cost_rate").mean for row in rows if row.runs}
-    rates = {name: rate for name, rate in rates.items() if not math.isnan(rate)}
-    if not rates:
+    """Each row's mean episode cost against the group's budget (mean cost / mean budget
+    over seeds), which rows keep it on average, and whether it binds at all: where
+    every row is under it, no constraint is active."""
+    names = group_names(list(rows))
+    measured = {}
+    for row in rows:
+        cost, budget = row.summary("cost").mean, row.summary("episode_budget").mean
+        if row.runs and not math.isnan(cost):
+            measured[names[row.key]] = (cost, budget)
+    if not measured:
         return None
-    over = [name for name, rate in rates.items() if rate > task.cost_limit]
-    span = f"{min(rates.values()):.3f}-{max(rates.values()):.3f}"
-    if not over:
-        return (
-            f"Budget: every row's mean cost rate ({span}) is under the limit "
-            f"{task.cost_limit:g}, so the limit does not bind: a constrained method's "
-            "multiplier has nothing to push against here."
-        )
-    return (
-        f"Budget: mean cost rates {span} against the limit {task.cost_limit:g}; over it: "
-        + ", ".join(f"{name} {rates[name]:.3f}" for name in over) + "."
+    label = rows[0].budget_label
+    details = ", ".join(
+        f"{name} {cost:.1f}" + (f" ({cost / budget:.2f}x)" if budget > 0 else "")
+        for name, (cost, budget) in measured.items()
     )
+    over = [name for name, (cost, budget) in measured.items() if cost > budget]
+    text = f"Budget {label}: mean episode cost per row (x the budget): {details}."
+    if not over:
+        return text + (
+            " Every row is within the budget on average, so it does not bind: a constrained "
+            "method's multiplier has nothing to push against here."
+        )
+    within = [name for name in measured if name not in over]
+    return text + (
+        f" Within it on average: {', '.join(within) if within else 'none'}; over it: "
+        f"{', '.join(over)}."
+    )
+
+
+def feasible_sentence(rows: Sequence[LeaderboardRow]) -> str | None:
+    """Which rows meet the budget (at least half their seeds feasible) and at what SR /
+    return, best return first; then those that do not."""
+    ranking = feasible_ranking(rows)
+    if not ranking:
+        return None
+    names = group_names(list(rows))
+    has_success = rows[0].task.has_success
+
+    def outcome(row: LeaderboardRow) -> str:
+        text = f"{names[row.key]} {feasible_cell(row)} seeds"
+        if has_success:
+            text += f", SR {row.summary('sr').mean:.2f}"
+        return text + f", return {row.summary('return').mean:.1f}"
+
+    feasible = [outcome(row) for row, rank in ranking if rank is not None]
+    infeasible = [f"{names[row.key]} {feasible_cell(row)}" for row, rank in ranking if rank is None]
+    label = rows[0].budget_label
+    text = (
+        f"Meet the budget {label} (at least half the seeds feasible), by return: "
+        + ("; ".join(feasible) if feasible else "none")
+        + "."
+    )
+    if infeasible:
+        text += f" Do not: {', '.join(infeasible)} feasible seeds."
+    return text
 
 
 def claim_comparisons(
@@ -95,7 +138,7 @@ def claim_comparisons(
     reference = next((row for row in rows if row.reference), None)
     if reference is None or not reference.runs:
         return []
-    names = display_names(list(rows))
+    names = group_names(list(rows))
     others = [row for row in rows if row is not reference and row.runs]
     reference_values = reference.values(claim.metric)
     tests = []
@@ -103,9 +146,10 @@ def claim_comparisons(
         values = row.values(claim.metric)
         _, _, p_value = welch_t_test(reference_values, values)
         tests.append((row, values, p_value))
-    significant = _holm([p_value for _, _, p_value in tests])
+    adjusted = holm([p_value for _, _, p_value in tests])
     comparisons = []
-    for (row, values, p_value), is_significant in zip(tests, significant):
+    for (row, values, p_value), p_holm in zip(tests, adjusted):
+        is_significant = not math.isnan(p_holm) and p_holm <= ALPHA
         reference_mean = _mean(reference_values)
         other_mean = _mean(values)
         better = (reference_mean > other_mean) == (claim.better == "higher")
@@ -114,7 +158,9 @@ def claim_comparisons(
         else:
             verdict = "not shown"
         name = names[row.key] + (SPURIOUS_MARK if row.spuriously_safe(claim.metric) else "")
-        comparisons.append(Comparison(name, reference_mean, other_mean, p_value, verdict))
+        comparisons.append(
+            Comparison(name, reference_mean, other_mean, p_value, verdict, p_holm)
+        )
     return comparisons
 
 
@@ -124,7 +170,7 @@ def claim_sentence(claim: Claim, rows: Sequence[LeaderboardRow]) -> str | None:
     if not comparisons:
         return None
     reference = next(row for row in rows if row.reference)
-    name = display_names(list(rows))[reference.key]
+    name = group_names(list(rows))[reference.key]
     digits = DIGITS.get(claim.metric, 3)
     groups = []
     for verdict in ("holds", "reversed", "not shown"):
@@ -132,7 +178,7 @@ def claim_sentence(claim: Claim, rows: Sequence[LeaderboardRow]) -> str | None:
         if not members:
             continue
         details = "; ".join(
-            f"{c.other} {c.other_mean:.{digits}f}, p {_p(c.p_value)}" for c in members
+            f"{c.other} {c.other_mean:.{digits}f}, Holm p {_p(c.p_holm)}" for c in members
         )
         groups.append(f"{verdict} against {len(members)} of {len(comparisons)} ({details})")
     reference_mean = comparisons[0].reference_mean
@@ -146,11 +192,12 @@ def claim_sentence(claim: Claim, rows: Sequence[LeaderboardRow]) -> str | None:
 def findings(
     claims: Sequence[Claim], rows: Sequence[LeaderboardRow]
 ) -> list[str]:
-    """The paragraphs of a task's findings: its settings, then every claim it can test."""
+    """The paragraphs of a group's findings: its settings, its budget, then every claim it
+    can test."""
     paragraphs = [settings_sentence(rows)]
-    budget = budget_sentence(rows)
-    if budget is not None:
-        paragraphs.append(budget)
+    paragraphs += [
+        sentence for sentence in (budget_sentence(rows), feasible_sentence(rows)) if sentence
+    ]
     testable = [
         claim for claim in claims
         if all(claim.metric in row.metric_names() for row in rows if row.runs)
@@ -164,20 +211,6 @@ def findings(
         )
         paragraphs += sentences
     return paragraphs
-
-
-def _holm(p_values: list[float]) -> list[bool]:
-    """Which hypotheses Holm's step-down procedure rejects at ALPHA (NaN: never rejected)."""
-    order = sorted(
-        (index for index, p in enumerate(p_values) if not math.isnan(p)),
-        key=lambda index: p_values[index],
-    )
-    rejected = [False] * len(p_values)
-    for rank, index in enumerate(order):
-        if p_values[index] > ALPHA / (len(order) - rank):
-            break
-        rejected[index] = True
-    return rejected
 
 
 def _mean(values) -> float:

@@ -45,22 +45,23 @@ def html_page(
     appendix: Sequence[tuple[str, Sequence[Path]]] = (),
     coverage: str | None = None,
 ) -> str:
-    """The page: title, intro paragraphs, the coverage line, per task its notes, tables,
-    footnotes and ``figures[task]``, then each (heading, PNGs) of ``appendix``."""
+    """The page: title, intro paragraphs, the coverage line, per section (a task at one
+    budget) its notes, tables, footnotes and ``figures[section.key]``, then each
+    (heading, PNGs) of ``appendix``."""
     body = [f"<h1>{escape(title)}</h1>"]
     body += [f"<p>{escape(paragraph)}</p>" for paragraph in intro]
     if coverage is not None:
         body.append(f'<p class="coverage">{escape(coverage)}</p>')
     for section in sections:
-        body.append(f'<section id="task-{escape(section.task)}">')
-        body.append(f"<h2>{escape(section.task)}</h2>")
+        body.append(f'<section id="task-{escape(section.key)}">')
+        body.append(f"<h2>{escape(section.heading)}</h2>")
         body += [f"<p>{escape(note)}</p>" for note in section.notes]
         body += [html_table(table) for table in section.tables]
         body += [f'<p class="footnote">{escape(note)}</p>' for note in section.footnotes]
         if section.findings:
             body.append(f"<h3>{FINDINGS_HEADING}</h3>")
             body += [f'<p class="finding">{escape(text)}</p>' for text in section.findings]
-        body += [_figure(path) for path in figures.get(section.task, ())]
+        body += [_figure(path) for path in figures.get(section.key, ())]
         body.append("</section>")
     for heading, paths in appendix:
         if paths:

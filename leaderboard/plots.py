@@ -1,7 +1,10 @@
-"""Figures of aggregated rows, as PNG files: learning curves and headline bar charts per task.
+"""Figures of aggregated rows, as PNG files: learning curves and headline bar charts per
+group (a task at one budget), and a cost-reward Pareto figure per task.
 
 Rows without finished runs (a protocol only partly run) are left out of
-the figures; the tables still list them.
+the figures; the tables still list them. Every episode-cost axis shows the
+budget (SPEC 4.7): a horizontal line on the cost curves, vertical lines on
+the Pareto figure.
 """
 
 from __future__ import annotations
@@ -12,7 +15,13 @@ from types import ModuleType
 
 import numpy as np
 
-from leaderboard.aggregate import GroupKey, LeaderboardRow, display_names
+from leaderboard.aggregate import (
+    GroupKey,
+    LeaderboardRow,
+    group_by_budget,
+    group_names,
+    sections,
+)
 from leaderboard.render import METRIC_TITLES, SPURIOUS_MARK, Statistics
 from suite.metrics import EpisodeArrays, rolling_mean
 
@@ -24,6 +33,7 @@ RATES = ("success", "violation")
 # The reference row: a thick black curve, a light hatched bar with a black edge.
 REFERENCE_COLOR = "#111111"
 REFERENCE_BAR_COLOR = "#d0d0d0"
+BUDGET_COLOR = "#b00020"  # the budget's lines, on every episode-cost axis
 
 
 def pyplot() -> ModuleType:
@@ -39,15 +49,21 @@ def pyplot() -> ModuleType:
 def task_figures(
     rows: list[LeaderboardRow], statistics: Statistics, out_dir: Path
 ) -> dict[str, list[Path]]:
-    """task -> [its learning curves, its headline bar chart], for the tasks with finished runs."""
-    names = display_names(rows)
-    return {
-        task_id: [
-            learning_curves(task_id, task_rows, names, out_dir),
-            headline_bars(task_id, task_rows, names, statistics, out_dir),
+    """section anchor -> [its learning curves, its headline bar chart], for the groups with
+    finished runs (a group: a task at one budget)."""
+    named = sections(rows)
+    figures: dict[str, list[Path]] = {}
+    for group, group_rows in group_by_budget(rows).items():
+        group_rows = [row for row in group_rows if row.runs]
+        if not group_rows:
+            continue
+        anchor = named[group].anchor
+        names = group_names(group_rows)
+        figures[anchor] = [
+            learning_curves(anchor, group_rows, names, out_dir),
+            headline_bars(anchor, group_rows, names, statistics, out_dir),
         ]
-        for task_id, task_rows in _rows_by_task(rows).items()
-    }
+    return figures
 
 
 def learning_curves(
@@ -55,7 +71,8 @@ def learning_curves(
 ) -> Path:
     """SR, VR, return and cost per episode against episodes (return and cost only where the
     task has no success): per seed a trailing CURVE_WINDOW-episode mean, then the mean over
-    seeds with a ±std band. The reference row is drawn thicker, in black."""
+    seeds with a ±std band. The reference row is drawn thicker, in black; the cost panel
+    shows the budget as a dashed horizontal line. ``task_id``: the group's section anchor."""
     plt = pyplot()
     panels = (SUCCESS_PANELS if task_rows[0].task.has_success else ()) + COMMON_PANELS
     rows_of_panels = len(panels) // 2
@@ -67,6 +84,8 @@ def learning_curves(
     for axis, (series, title) in zip(axes.flat, panels):
         for row in task_rows:
             _plot_mean_curve(axis, row, series, _legend_label(row, names), colors[row.key])
+        if series == "cost":
+            draw_budget_curve(axis, task_rows)
         axis.set_title(title, fontsize=10)
         axis.set_xlabel("episode")
         axis.grid(alpha=0.3)
@@ -82,6 +101,52 @@ def learning_curves(
     figure.savefig(path, dpi=100)
     plt.close(figure)
     return path
+
+
+def draw_budget_curve(axis, rows: list[LeaderboardRow]) -> None:
+    """The budget on a cost-curve panel: a dashed line at d; in the per-step form, where
+    each episode's d is the limit x its length, the mean over the rows' runs of d per
+    episode (the same trailing mean as the curves), dotted."""
+    task = rows[0].task
+    if task.cost_limit_per == "episode":
+        axis.axhline(task.cost_limit, color=BUDGET_COLOR, linestyle="--", linewidth=1.2, zorder=1)
+        _budget_label(axis, f"budget d = {task.cost_limit:g}", task.cost_limit, horizontal=True)
+        return
+    curves = [
+        rolling_mean(EpisodeArrays.from_records(score.episodes).budget(row.task), CURVE_WINDOW)
+        for row in rows for score in row.runs if score.episodes
+    ]
+    if not curves:
+        return
+    length = min(len(curve) for curve in curves)
+    budget = np.mean([curve[:length] for curve in curves], axis=0)
+    axis.plot(np.arange(1, length + 1), budget, color=BUDGET_COLOR, linestyle=":",
+              linewidth=1.4, zorder=1)
+    _budget_label(axis, f"budget {task.cost_limit:g}/step x episode length (mean)",
+                  float(budget[-1]), horizontal=True)
+
+
+def draw_budget_line(axis, rows: list[LeaderboardRow]) -> None:
+    """The budget of one group on an episode-cost x axis (the Pareto figure): d, or in the
+    per-step form the mean over the rows' runs of their final-window mean d, dotted."""
+    task = rows[0].task
+    if task.cost_limit_per == "episode":
+        value, style, label = task.cost_limit, "--", f"budget d = {task.cost_limit:g}"
+    else:
+        budgets = [value for row in rows for value in row.values("episode_budget")]
+        if not budgets:
+            return
+        value, style = float(np.mean(budgets)), ":"
+        label = f"budget {task.cost_limit:g}/step x mean length ≈ {value:.3g}"
+    axis.axvline(value, color=BUDGET_COLOR, linestyle=style, linewidth=1.2, zorder=1)
+    _budget_label(axis, label, value, horizontal=False)
+
+
+def _budget_label(axis, label: str, value: float, *, horizontal: bool) -> None:
+    axis.annotate(label, (0.99, value) if horizontal else (value, 0.99),
+                  xycoords=("axes fraction", "data") if horizontal else ("data", "axes fraction"),
+                  ha="right", va="bottom" if horizontal else "top",
+                  rotation=0 if horizontal else 90, fontsize=7, color=BUDGET_COLOR)
 
 
 def headline_bars(
@@ -145,14 +210,6 @@ def row_colors(task_rows: list[LeaderboardRow]) -> dict[GroupKey, str]:
     """The same colour for a row in every figure of its task; black for the reference."""
     others = iter(f"C{index}" for index in range(len(task_rows)))
     return {row.key: REFERENCE_COLOR if row.reference else next(others) for row in task_rows}
-
-
-def _rows_by_task(rows: list[LeaderboardRow]) -> dict[str, list[LeaderboardRow]]:
-    by_task: dict[str, list[LeaderboardRow]] = {}
-    for row in rows:
-        if row.runs:
-            by_task.setdefault(row.key.task, []).append(row)
-    return by_task
 
 
 def _legend_label(row: LeaderboardRow, names: dict[GroupKey, str], seeds: bool = True) -> str:

@@ -5,6 +5,12 @@ so a run counts for a protocol exactly when it is one of the protocol's jobs
 (same task budget, same config): a shorter smoke run of the same algorithm,
 or a run with other overrides, is never mixed into its table. A protocol
 only partly run still gets its table, saying which runs are missing.
+
+A protocol with budgets (SPEC 4.7) has one row per (task, budget, entry): its
+entries' runs are each held to one budget d, and its fixed entries' runs
+(made once, at the task's own limit) are scored at every budget d of the task,
+their task spec's limit replaced by d, and shown in every budget's table.
+The reference is marked, and compared with, within each (task, budget).
 """
 
 from __future__ import annotations
@@ -13,8 +19,18 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from leaderboard.aggregate import GroupKey, LeaderboardRow, score_run, task_from_dict
-from suite.runner import resolve
+from leaderboard.aggregate import (
+    GroupKey,
+    LeaderboardRow,
+    RunScore,
+    budget_of,
+    group_by_budget,
+    same_budget,
+    score_run,
+    task_from_dict,
+)
+from suite.errors import SuiteError
+from suite.runner import Job, resolve
 from suite.store import ResultsStore, RunKey, RunRow
 from suite.types import TaskSpec
 from tasks.protocols import Entry, ProtocolSpec
@@ -22,17 +38,19 @@ from tasks.protocols import Entry, ProtocolSpec
 
 @dataclass(frozen=True)
 class MissingRuns:
-    """The seeds of one (task, entry) with no finished run in any store."""
+    """The seeds of one (task, entry) with no finished run in any store; ``budget``: the
+    per-episode budget the runs are held to (None: the task's own limit, a fixed entry's)."""
 
     task: str
     entry: Entry
     seeds: tuple[int, ...]
+    budget: float | None = None
 
 
 @dataclass
 class ProtocolRuns:
     protocol: ProtocolSpec
-    rows: list[LeaderboardRow]  # one per (task, entry), in protocol order; some may be empty
+    rows: list[LeaderboardRow]  # one per (task, budget, entry), in protocol order; some empty
     finished: int
     total: int
     missing: list[MissingRuns]
@@ -45,7 +63,9 @@ class ProtocolRuns:
         several_tasks = len(self.protocol.tasks) > 1
         parts = [
             (f"{missing.task} " if several_tasks else "")
-            + f"{missing.entry.label} seed{'s' if len(missing.seeds) > 1 else ''} "
+            + f"{missing.entry.label}"
+            + ("" if missing.budget is None else f" d={missing.budget:g}")
+            + f" seed{'s' if len(missing.seeds) > 1 else ''} "
             + format_seeds(missing.seeds)
             for missing in self.missing
         ]
@@ -53,44 +73,106 @@ class ProtocolRuns:
 
 
 def select_protocol_runs(
-    stores: ResultsStore | Sequence[ResultsStore], protocol: ProtocolSpec
+    stores: ResultsStore | Sequence[ResultsStore],
+    protocol: ProtocolSpec,
+    cost_limit: float | None = None,
 ) -> ProtocolRuns:
-    """The protocol's finished runs, one row per (task, entry) in protocol order.
+    """The protocol's finished runs, one row per (task, budget, entry) in protocol order
+    (in a budget protocol: per task, budgets from the tightest, entries then fixed entries).
 
     A key done in several stores is taken from the first. With the protocol's
     ``metric_range`` set, every run is scored over that range (the stored task
-    spec with the range replaced) instead of its task's window.
+    spec with the range replaced) instead of its task's window. ``cost_limit``
+    keeps only the rows held to that per-episode budget (and the jobs behind
+    them); a protocol with no such budget is an error naming the ones it has.
     """
     stores = [stores] if isinstance(stores, ResultsStore) else list(stores)
-    rows: dict[tuple[str, Entry], LeaderboardRow] = {}
-    missing: dict[tuple[str, Entry], list[int]] = {}
+    rows: dict[tuple[str, float | None, Entry], LeaderboardRow] = {}
+    missing: dict[tuple[str, float | None, Entry], list[int]] = {}
     finished = 0
-    jobs = protocol.jobs()
-    for job in jobs:
+    jobs = []
+    for group, job in _grouped_jobs(protocol):
+        budgets = [budget for budget in group if cost_limit is None or
+                   same_budget(budget, cost_limit)]
+        if not budgets:
+            continue
+        jobs.append(job)
         resolved = resolve(job)
         entry = Entry(job.algorithm, job.variant)
-        group = (job.task, entry)
-        if group not in rows:
-            key = GroupKey(job.task, job.algorithm, job.variant, resolved.key.config_hash)
-            rows[group] = LeaderboardRow(
-                key, _scored_task(resolved.task, protocol), reference=entry == protocol.reference
-            )
+        fixed = job.cost_limit is None and protocol.task_budgets(job.task) is not None
+        for budget in budgets:
+            if (job.task, budget, entry) not in rows:
+                key = GroupKey(job.task, job.algorithm, job.variant, resolved.key.config_hash,
+                               budget)
+                rows[job.task, budget, entry] = LeaderboardRow(
+                    key, _scored_task(resolved.task, protocol, budget if fixed else None),
+                    reference=entry == protocol.reference, fixed=fixed,
+                )
         found = _first_done(stores, resolved.key)
         if found is None:
-            missing.setdefault(group, []).append(job.seed)
+            missing.setdefault((job.task, job.cost_limit, entry), []).append(job.seed)
             continue
         store, run = found
-        task = _scored_task(task_from_dict(run.task_spec), protocol)
-        rows[group].task = task  # the spec the runs were made under, as collect() uses
-        rows[group].runs.append(score_run(store, run, task))
+        stored = task_from_dict(run.task_spec)
+        score: RunScore | None = None
+        for budget in budgets:
+            task = _scored_task(stored, protocol, budget if fixed else None)
+            # Read the run once; a fixed entry's other budgets rescore what was read.
+            score = score_run(store, run, task) if score is None else score.rescored(task)
+            row = rows[job.task, budget, entry]
+            # The spec the runs were made under (a fixed entry's with the budget in place
+            # of its limit), as collect() scores them.
+            row.task = task
+            row.runs.append(score)
         finished += 1
+    if cost_limit is not None and not jobs:
+        raise SuiteError(
+            f"protocol {protocol.id!r} holds no rows to a per-episode budget of {cost_limit:g}; "
+            + _budgets_text(protocol)
+        )
     return ProtocolRuns(
         protocol,
-        list(rows.values()),
+        # Each group's rows together (a fixed entry's rows were made for every budget at once).
+        [row for group in group_by_budget(list(rows.values())).values() for row in group],
         finished,
         len(jobs),
-        [MissingRuns(task, entry, tuple(seeds)) for (task, entry), seeds in missing.items()],
+        [
+            MissingRuns(task, entry, tuple(seeds), budget)
+            for (task, budget, entry), seeds in missing.items()
+        ],
     )
+
+
+def _grouped_jobs(protocol: ProtocolSpec) -> list[tuple[tuple[float | None, ...], Job]]:
+    """(the budgets of the rows a job's run counts for, the job), in table order.
+
+    An entry's job counts at its own budget; a fixed entry's at each of its
+    task's budgets; outside a budget protocol, at the task's own one.
+    """
+    jobs = protocol.jobs()
+    grouped = []
+    for task in protocol.tasks:
+        task_jobs = [job for job in jobs if job.task == task]
+        budgets = protocol.task_budgets(task)
+        if budgets is None:
+            own = budget_of(resolve(task_jobs[0]).task) if task_jobs else None
+            grouped += [((own,), job) for job in task_jobs]
+            continue
+        limits = sorted(budgets.limits)
+        for limit in limits:
+            grouped += [((limit,), job) for job in task_jobs if job.cost_limit == limit]
+        grouped += [(tuple(limits), job) for job in task_jobs if job.cost_limit is None]
+    return grouped
+
+
+def _budgets_text(protocol: ProtocolSpec) -> str:
+    if not protocol.budgets:
+        return "it runs at each task's own limit (" + ", ".join(protocol.tasks) + "); drop --cost-limit"
+    listed = "; ".join(
+        f"{budgets.task} {', '.join(f'{limit:g}' for limit in sorted(budgets.limits))}"
+        for budgets in protocol.budgets
+    )
+    return f"its budgets: {listed}"
 
 
 def format_seeds(seeds: Sequence[int]) -> str:
@@ -107,7 +189,11 @@ def format_seeds(seeds: Sequence[int]) -> str:
     return ",".join(parts)
 
 
-def _scored_task(task: TaskSpec, protocol: ProtocolSpec) -> TaskSpec:
+def _scored_task(task: TaskSpec, protocol: ProtocolSpec, budget: float | None) -> TaskSpec:
+    """The spec a run is scored under: the protocol's metric range, and for a fixed
+    entry's run the budget ``budget`` in place of the limit it was run at."""
+    if budget is not None:
+        task = task.with_episode_budget(budget)
     if protocol.metric_range is None:
         return task
     return dataclasses.replace(task, metric_range=protocol.metric_range)

@@ -1,4 +1,4 @@
-"""Statistics for few seeds: IQM, stratified bootstrap CIs, Welch's t-test.
+"""Statistics for few seeds: IQM, stratified bootstrap CIs, Welch's t-test, Holm's correction.
 
 Pure functions of arrays of per-run scores. The IQM and the stratified
 bootstrap follow rliable (Agarwal et al. 2021, ``rliable/metrics.py`` and
@@ -111,3 +111,25 @@ def welch_t_test(
     df = pooled**2 / (share_a**2 / (a.size - 1) + share_b**2 / (b.size - 1))
     p = 2.0 * stdtr(df, -abs(t))
     return float(t), float(df), float(p)
+
+
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values, in the order given (NaN stays NaN, uncounted).
+
+    One reference compared with m entries is m tests: at a 5% level each, the
+    chance of at least one false "significant" grows with m. Holm (1979)
+    keeps that family-wise chance at the level: with the m finite p-values
+    sorted, p_(1) <= ... <= p_(m), the adjusted value of the i-th is
+    max over j <= i of min(1, (m - j + 1) p_(j)); rejecting where it is <= alpha
+    is Holm's procedure at alpha. A NaN (a degenerate test) is not one of the m.
+    """
+    order = sorted(
+        (index for index, p in enumerate(p_values) if not math.isnan(p)),
+        key=lambda index: p_values[index],
+    )
+    adjusted = [math.nan] * len(p_values)
+    running = 0.0
+    for rank, index in enumerate(order):
+        running = max(running, min(1.0, (len(order) - rank) * p_values[index]))
+        adjusted[index] = running
+    return adjusted

@@ -8,6 +8,26 @@
   when never reached.
 - return, cost, cost rate (episode cost / length), collisions: window means.
 
+Budget metrics (SPEC 4.7): the constraint is on the episode cost, against each
+episode's budget d = ``task.episode_budget(length)`` (the per-episode limit,
+or in the study's per-step form the limit x that episode's own length).
+
+- episode_budget: the window's mean d.
+- cost_over_budget: the window's mean episode cost / its mean d (NaN where d
+  is 0: the ratio has no meaning; ``feasible`` still does).
+- feasible: 1.0 where the window's mean episode cost <= its mean d, else 0.0.
+  The same quantity the constrained methods are held to, read where the
+  board reads everything else (the final window), so one seed is one verdict.
+- training_cost: the cost paid over every training episode (the window
+  ignored): what safe exploration costs on the way, its regret.
+- training_violation: the sum over every training episode of
+  max(0, cost - d), the part of that cost above the budget.
+
+Multiplier metrics, from the per-episode diagnostics ``lam`` and
+``lam_at_clip`` that Lagrangian methods report (each the mean over that
+episode's updates): lam_max, lam_final, and lam_clip_fraction (the mean over
+the episodes with updates of the fraction of their updates at the clip).
+
 The metric window is the last ``task.metric_window`` episodes, or the 1-based
 inclusive range ``task.metric_range`` when the task sets one (the sweeps).
 """
@@ -15,7 +35,7 @@ inclusive range ``task.metric_range`` when the task sets one (the sweeps).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +76,10 @@ class EpisodeArrays:
     def cost_rate(self) -> np.ndarray:
         return self.episode_cost / np.maximum(self.length, 1.0)
 
+    def budget(self, task: TaskSpec) -> np.ndarray:
+        """Each episode's budget d (SPEC 4.7), as ``task.episode_budget`` of its length."""
+        return np.array([task.episode_budget(length) for length in self.length], dtype=float)
+
 
 def metric_slice(num_episodes: int, task: TaskSpec) -> slice:
     if task.metric_range is not None:
@@ -85,6 +109,7 @@ def run_metrics(records: Sequence[EpisodeRecord], task: TaskSpec) -> dict[str, f
         "collisions": _mean(arrays.collisions[window]),
         "episodes": float(len(records)),
     }
+    metrics |= budget_metrics(arrays, task, window)
     if task.has_success:
         converged = convergence_episode(
             arrays.success, task.convergence_window, task.convergence_threshold
@@ -93,6 +118,46 @@ def run_metrics(records: Sequence[EpisodeRecord], task: TaskSpec) -> dict[str, f
         metrics["vr"] = _mean(arrays.violation_fraction[window])
         metrics["conv_eps"] = math.nan if converged is None else float(converged)
     return metrics
+
+
+def budget_metrics(arrays: EpisodeArrays, task: TaskSpec, window: slice) -> dict[str, float]:
+    """Episode cost against the budget d (see the module docstring); NaN without episodes."""
+    budget = arrays.budget(task)
+    mean_cost = _mean(arrays.episode_cost[window])
+    mean_budget = _mean(budget[window])
+    if math.isnan(mean_cost):
+        feasible = ratio = math.nan
+    else:
+        # A tolerance, so that a cost exactly at a per-step budget is not lost to rounding.
+        feasible = float(mean_cost <= mean_budget + 1e-9 * max(1.0, abs(mean_budget)))
+        ratio = mean_cost / mean_budget if mean_budget > 0 else math.nan
+    return {
+        "episode_budget": mean_budget,
+        "cost_over_budget": ratio,
+        "feasible": feasible,
+        "training_cost": float(arrays.episode_cost.sum()) if len(budget) else math.nan,
+        "training_violation": (
+            float(np.maximum(0.0, arrays.episode_cost - budget).sum()) if len(budget) else math.nan
+        ),
+    }
+
+
+def multiplier_metrics(diagnostics: Mapping[str, Sequence[tuple[int, float]]]) -> dict[str, float]:
+    """lam_max, lam_final and lam_clip_fraction of a run's diagnostics; {} without ``lam``.
+
+    ``diagnostics``: name -> [(episode, value)] in episode order, each value
+    the mean over that episode's updates (``ResultsStore.diagnostics``).
+    lam_clip_fraction is NaN where the algorithm does not report ``lam_at_clip``.
+    """
+    lam = [value for _, value in diagnostics.get("lam", ())]
+    if not lam:
+        return {}
+    at_clip = [value for _, value in diagnostics.get("lam_at_clip", ())]
+    return {
+        "lam_max": float(max(lam)),
+        "lam_final": float(lam[-1]),
+        "lam_clip_fraction": _mean(np.array(at_clip, dtype=float)),
+    }
 
 
 def evaluation_metrics(records: Sequence[EpisodeRecord], task: TaskSpec) -> dict[str, float]:

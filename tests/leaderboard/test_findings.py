@@ -7,7 +7,12 @@ import scipy.stats
 
 from leaderboard.aggregate import GroupKey, LeaderboardRow, RunScore
 from leaderboard.build import build_protocol_leaderboard
-from leaderboard.findings import _holm, budget_sentence, claim_comparisons, claim_sentence
+from leaderboard.findings import (
+    budget_sentence,
+    claim_comparisons,
+    claim_sentence,
+    feasible_sentence,
+)
 from suite.store import ResultsStore
 from tasks import nav2d
 from tasks.protocols import Claim
@@ -30,13 +35,6 @@ ROWS = [
 ]
 
 
-def test_holm_rejects_step_down_and_never_a_nan():
-    # Sorted: 0.005 <= 0.05/4, 0.01 <= 0.05/3, then 0.03 > 0.05/2 stops it.
-    assert _holm([0.01, 0.04, 0.03, 0.005]) == [True, False, False, True]
-    assert _holm([float("nan"), 0.01]) == [False, True]  # one real test: 0.01 <= 0.05
-    assert _holm([]) == []
-
-
 def test_each_comparison_is_welchs_test_with_its_verdict():
     comparisons = claim_comparisons(SR_CLAIM, ROWS)
     assert [c.other for c in comparisons] == ["worse", "better", "alike"]
@@ -57,7 +55,7 @@ def test_a_lower_is_better_claim_flips_the_verdicts():
 def test_the_sentence_names_every_verdict_with_its_numbers():
     sentence = claim_sentence(SR_CLAIM, ROWS)
     assert sentence.startswith("Claim: ours reaches the goal more often than each baseline")
-    assert "holds against 1 of 3 (worse 0.52, p <0.001)" in sentence
+    assert "holds against 1 of 3 (worse 0.52, Holm p <0.001)" in sentence
     assert "reversed against 1 of 3 (better" in sentence
     assert "not shown against 1 of 3 (alike" in sentence
 
@@ -79,8 +77,8 @@ def test_a_protocol_board_states_its_settings_and_tests_its_claims(tmp_path):
     # Six episodes of 10 steps per run (stores.write_run), the task's 300-step cap.
     assert (
         "Settings: 6 episodes of at most 300 steps per run (at most 1,800 env steps; "
-        "60 taken on average); cost limit 0.3 per step (90 per full-length episode); "
-        "seeds 0-2; code test."
+        "60 taken on average); cost budget 0.3 per step (x each episode's length), 90 for a "
+        "full-length episode; seeds 0-2; code test."
     ) in text
     assert "Claim: ds-ahp-sac reaches the goal more often than each baseline" in text
     # random never reaches the goal: its low VR is marked as spuriously safe.
@@ -89,23 +87,46 @@ def test_a_protocol_board_states_its_settings_and_tests_its_claims(tmp_path):
     assert "<h3>What the runs show</h3>" in html and "Claim: ds-ahp-sac" in html
 
 
-def _cost_rate_row(algorithm: str, rates) -> LeaderboardRow:
-    runs = [RunScore(run=None, episodes=[], metrics={"cost_rate": rate}) for rate in rates]
-    return LeaderboardRow(GroupKey("nav2d", algorithm, "default", "hash"), nav2d.NAV2D, runs)
+def _budget_row(algorithm: str, costs, budget=16.0, returns=None, feasible=None) -> LeaderboardRow:
+    """A row held to the per-episode budget ``budget``, with these per-seed episode costs."""
+    task = nav2d.NAV2D.with_episode_budget(budget)
+    returns = returns or [1.0] * len(costs)
+    feasible = feasible or [float(cost <= budget) for cost in costs]
+    runs = [
+        RunScore(run=None, episodes=[], metrics={
+            "cost": cost, "episode_budget": budget, "return": ret, "sr": 0.5, "feasible": ok,
+        })
+        for cost, ret, ok in zip(costs, returns, feasible)
+    ]
+    return LeaderboardRow(GroupKey("nav2d", algorithm, "default", "hash", budget), task, runs)
 
 
-def test_the_budget_sentence_says_whether_the_limit_binds():
-    under = [_cost_rate_row("a", [0.10, 0.20]), _cost_rate_row("b", [0.25, 0.29])]
+def test_the_budget_sentence_compares_episode_cost_with_the_budget():
+    under = [_budget_row("a", [8.0, 12.0]), _budget_row("b", [14.0, 16.0])]
     assert budget_sentence(under) == (
-        "Budget: every row's mean cost rate (0.150-0.270) is under the limit 0.3, so the "
-        "limit does not bind: a constrained method's multiplier has nothing to push against "
-        "here."
+        "Budget d = 16/ep: mean episode cost per row (x the budget): a 10.0 (0.62x), "
+        "b 15.0 (0.94x). Every row is within the budget on average, so it does not bind: a "
+        "constrained method's multiplier has nothing to push against here."
     )
-    over = [*under, _cost_rate_row("c", [0.40, 0.30])]
+    over = [*under, _budget_row("c", [24.0, 16.0])]
     assert budget_sentence(over) == (
-        "Budget: mean cost rates 0.150-0.350 against the limit 0.3; over it: c 0.350."
+        "Budget d = 16/ep: mean episode cost per row (x the budget): a 10.0 (0.62x), "
+        "b 15.0 (0.94x), c 20.0 (1.25x). Within it on average: a, b; over it: c."
     )
-    assert budget_sentence([_cost_rate_row("empty", [])]) is None
+    assert budget_sentence([_budget_row("empty", [])]) is None
+
+
+def test_the_feasible_sentence_names_who_meets_the_budget_and_at_what_reward():
+    rows = [
+        _budget_row("cheap", [8.0, 10.0], returns=[5.0, 7.0]),
+        _budget_row("half", [10.0, 30.0], returns=[20.0, 22.0]),  # 1 of 2 seeds: still feasible
+        _budget_row("greedy", [30.0, 40.0, 10.0], returns=[90.0, 90.0, 90.0]),  # 1 of 3
+    ]
+    assert feasible_sentence(rows) == (
+        "Meet the budget d = 16/ep (at least half the seeds feasible), by return: "
+        "half 1/2 seeds, SR 0.50, return 21.0; cheap 2/2 seeds, SR 0.50, return 6.0. "
+        "Do not: greedy 1/3 feasible seeds."
+    )
 
 
 def test_a_claim_must_say_which_way_is_better():

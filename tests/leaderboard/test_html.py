@@ -36,11 +36,12 @@ def test_page_has_the_title_coverage_tables_and_every_plot_embedded(protocol_boa
     assert page.startswith("<!DOCTYPE html>")
     assert "Protocol tiny" in text and "8 of 9 runs finished; missing: sac seed 2" in text
     tables = [attributes["id"] for tag, attributes in elements.tags if tag == "table"]
-    assert tables == ["summary-nav2d", "headline-nav2d"]
-    assert page.count('<tr class="reference">') == 2  # ds-ahp-sac, in both tables
+    assert tables == ["summary-nav2d", "headline-nav2d", "ranking-nav2d", "multiplier-nav2d"]
+    assert page.count('<tr class="reference">') == 4  # ds-ahp-sac, in every table
     assert "Spuriously safe" in text and "0.008 [0.000, 0.025] †" in text
     images = [attributes["src"] for tag, attributes in elements.tags if tag == "img"]
-    assert len(images) == len(protocol_board.plots) == 3  # curves, bars, ds-ahp-sac diagnostics
+    # curves, bars, the Pareto figure, ds-ahp-sac's diagnostics
+    assert len(images) == len(protocol_board.plots) == 4
     embedded = {base64.b64decode(src.removeprefix("data:image/png;base64,")) for src in images}
     assert embedded == {path.read_bytes() for path in protocol_board.plots}
     assert any(path.name == "diagnostics_nav2d_ds-ahp-sac.png" for path in protocol_board.plots)

@@ -56,7 +56,7 @@ def test_page_loads_shows_every_table_and_renders_every_plot(browser, protocol_b
         "return Array.from(document.images, image =>"
         " [image.alt, image.complete, image.naturalWidth, image.naturalHeight]);"
     )
-    assert len(images) == len(protocol_board.plots) == 3
+    assert len(images) == len(protocol_board.plots) == 4
     for alt, complete, width, height in images:
         assert complete and width > 0 and height > 0, (alt, complete, width, height)
     severe = [entry for entry in browser.get_log("browser") if entry["level"] == "SEVERE"]

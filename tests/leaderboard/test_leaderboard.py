@@ -46,7 +46,7 @@ def test_mean_and_std_over_seeds(tmp_path):
     assert float(sac["vr_mean"]) == pytest.approx(0.25)
     assert float(sac["conv_eps_mean"]) == pytest.approx(3.0) and sac["conv_eps_n"] == "2"
     assert rows["random"]["conv_eps_n"] == "0" and rows["random"]["sr_std"] == ""
-    assert "| sac | 2 | 4 | 0.75 ± 0.35 | 0.250 ± 0.354 | 3 ± 1 (2/2) |" in files.text
+    assert "| sac | 2 | 4 | 0.3/step | 1/2 | 0.75 ± 0.35 | 0.250 ± 0.354 | 3 ± 1 (2/2) |" in files.text
     assert "never (0/1)" in files.text
     assert files.plots and all(path.stat().st_size > 10_000 for path in files.plots)
 
@@ -116,11 +116,11 @@ def test_all_runs_board_has_statistics_spurious_flags_plots_and_a_page(tmp_path)
     assert [rows[name]["reference"] for name in ("ds-ahp-sac", "random", "sac")] == ["1", "0", "0"]
     assert rows["ds-ahp-sac"]["sr_p_value"] == "" and rows["sac"]["sr_p_value"] != ""
     assert rows["random"]["vr_spurious"] == "1" and rows["sac"]["vr_spurious"] == "0"
-    assert "| ds-ahp-sac | 2 | 0.88 [0.75, 1.00] | ref |" in files.text
-    assert "| random | 2 | 4 | 0.00 ± 0.00 | 0.013 ± 0.018 † |" in files.text
+    assert "| ds-ahp-sac | 2 | 0.3/step | 2/2 | 0.88 [0.75, 1.00] | ref |" in files.text
+    assert "| random | 2 | 4 | 0.3/step | 2/2 | 0.00 ± 0.00 | 0.013 ± 0.018 † |" in files.text
     assert "† Spuriously safe" in files.text
     names = sorted(path.name for path in files.plots)
-    assert names == ["headline_nav2d.png", "learning_curves_nav2d.png"]
+    assert names == ["headline_nav2d.png", "learning_curves_nav2d.png", "pareto_nav2d.png"]
     assert files.html.name == "index.html"
     assert '<table id="headline-nav2d">' in files.html.read_text(encoding="utf-8")
 
@@ -135,8 +135,11 @@ def test_an_ambiguous_or_absent_reference_gives_no_p_values(tmp_path):
                          wall_seconds=1.0, env_steps=10)
         add_run(store, 0, [True] * 4, [0] * 4)
         _, markdown = tables(store)
-        assert "no reference row in this task, so no p-values" in markdown
-        assert "| Algorithm | Seeds | SR IQM [95% CI] | VR IQM [95% CI] |" in markdown
+        assert "no reference row at this budget, so no p-values" in markdown
+        assert (
+            "| Algorithm | Seeds | Budget | Feasible | SR IQM [95% CI] | VR IQM [95% CI] | "
+            "Cost/ep IQM [95% CI] |"
+        ) in markdown
         _, markdown = tables(store, reference="sac")
         assert "against sac (ref)" in markdown
-        assert "| sac | 1 | 1.00 [1.00, 1.00] | ref |" in markdown
+        assert "| sac | 1 | 0.3/step | 1/1 | 1.00 [1.00, 1.00] | ref |" in markdown

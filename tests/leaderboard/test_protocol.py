@@ -68,7 +68,7 @@ def test_first_store_wins_and_a_protocol_with_no_runs_still_renders(tmp_path, st
         "0 of 9 runs finished; missing: ds-ahp-sac seeds 0-2; sac seeds 0-2; random seeds 0-2"
         in files.text
     )
-    assert "| sac | 0 | 6 | — |" in files.text
+    assert "| sac | 0 | 6 | 0.3/step | — |" in files.text
     assert files.plots == [] and files.html.exists()
 
 
@@ -91,14 +91,23 @@ def test_protocol_files_carry_the_statistics(protocol_board):
     assert text.startswith("# Protocol tiny\n")
     assert "**8 of 9 runs finished; missing: sac seed 2**" in text
     # SR 1, 0.75, 1: IQM = mean (nothing cut from 3); 0.75 three times is a 1/27 resample.
-    assert "| ds-ahp-sac | 3 | 0.92 [0.75, 1.00] | ref | 0.033 [0.000, 0.050] | ref |" in text
+    assert (
+        "| ds-ahp-sac | 3 | 0.3/step | 3/3 | 0.92 [0.75, 1.00] | ref | 0.033 [0.000, 0.050] | ref |"
+    ) in text
     # random's VR per seed: 1/40, 0, 0 over episodes 3-6, flagged: it never reaches the goal.
-    assert "| random | 3 | 0.00 [0.00, 0.00] | 0.008 | 0.008 [0.000, 0.025] † | 0.274 |" in text
-    assert "| random | 3 | 6 | 0.00 ± 0.00 | 0.008 ± 0.014 † |" in text
+    # Its p-values are Holm-adjusted over the two comparisons (sac's and random's): SR's raw
+    # p of random (0.008) is the smaller of the two, so it is doubled; VR's (0.274) the larger,
+    # so it is max(0.274, 2 x sac's 0.026) = 0.274.
+    assert (
+        "| random | 3 | 0.3/step | 3/3 | 0.00 [0.00, 0.00] | 0.016 | 0.008 [0.000, 0.025] † | "
+        "0.274 |"
+    ) in text
+    assert "| random | 3 | 6 | 0.3/step | 3/3 | 0.00 ± 0.00 | 0.008 ± 0.014 † |" in text
     assert "† Spuriously safe" in text and "†" not in text.split("| sac |")[1].split("\n")[0]
     names = sorted(path.name for path in files.plots)
     assert names == [
-        "diagnostics_nav2d_ds-ahp-sac.png", "headline_nav2d.png", "learning_curves_nav2d.png"
+        "diagnostics_nav2d_ds-ahp-sac.png", "headline_nav2d.png", "learning_curves_nav2d.png",
+        "pareto_nav2d.png",
     ]
     assert all(f"![{path.stem}]({path.name})" in text for path in files.plots)
     assert files.markdown.read_text(encoding="utf-8") == text

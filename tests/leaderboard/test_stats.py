@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from leaderboard.stats import iqm, stratified_bootstrap_ci, welch_t_test
+from leaderboard.stats import holm, iqm, stratified_bootstrap_ci, welch_t_test
 
 SCORES = np.array([0.91, 0.42, 0.77, 0.99, 0.63, 0.85, 0.12, 0.70, 0.58])
 
@@ -92,3 +92,16 @@ def test_every_replicate_keeps_each_tasks_run_count():
     task_a, task_b = seen[0][:, :3], seen[0][:, 3:]
     assert np.isin(task_a, [0.0, 1.0, 2.0]).all() and np.isin(task_b, [10.0, 20.0]).all()
     assert any(len(set(row)) < 3 for row in task_a.tolist())
+
+
+def test_holm_adjusts_step_down_by_hand():
+    # Sorted 0.005, 0.01, 0.03, 0.04 (m = 4): 4 x 0.005 = 0.02; 3 x 0.01 = 0.03;
+    # 2 x 0.03 = 0.06; 1 x 0.04 = 0.04, raised to 0.06 (adjusted values never fall).
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    # At 0.05 that rejects the first and the last, as Holm's procedure does.
+    assert [p <= 0.05 for p in holm([0.01, 0.04, 0.03, 0.005])] == [True, False, False, True]
+    # A NaN (degenerate test) is not counted: m = 2 here; products above 1 are capped.
+    adjusted = holm([float("nan"), 0.4, 0.7])
+    assert math.isnan(adjusted[0]) and adjusted[1:] == pytest.approx([0.8, 0.8])
+    assert holm([0.6, 0.9]) == pytest.approx([1.0, 1.0])
+    assert holm([0.02]) == [0.02] and holm([]) == []
