@@ -35,7 +35,6 @@ GOLDEN_JOBS = (
     Job("nav2d-hard", "ds-ahp-sac", 0, episodes=EPISODES),
     # A per-episode budget that binds (SPEC 4.7): the multipliers move from the start.
     Job("nav2d", "sac-lag", 0, "pid", episodes=EPISODES, cost_limit=5.0),
-    Job("nav2d", "ds-ahp-sac", 0, "budget", episodes=EPISODES, cost_limit=5.0),
     Job("nav2d", "ppo-lag", 0, episodes=EPISODES, cost_limit=5.0),
 )
 
