@@ -215,7 +215,7 @@ class CVPOConfig:
     initial_eta: float = 0.1  # eta's first warm start [ours, as the original]
     initial_lam: float = 0.1  # lam's first warm start [ours, as the original]
     eta_min: float = 1e-6  # bounds of eta in the dual [ours, as the original]
-    eta_max: float = 1e5
+    eta_max: float = 1e5  # (with eta_min)
     # scipy minimiser of (4.6e): "SLSQP" [ours, as the original] or "L-BFGS-B"
     dual_method: str = "SLSQP"
     dual_max_iterations: int = 50  # its iteration cap per update [ours; the original: 10]
@@ -236,10 +236,10 @@ class CVPOConfig:
     # make KL_mu swing between 0.4x and 1.7x its bound; these (about a third) settle
     # on it within ~40 M-step iterations. The caps are raised so that the trust
     # regions can always bind.
-    alpha_mu_lr: float = 10.0
-    alpha_sigma_lr: float = 1000.0
-    alpha_mu_max: float = 100.0
-    alpha_sigma_max: float = 10000.0
+    alpha_mu_lr: float = 10.0  # the mean trust region's step
+    alpha_sigma_lr: float = 1000.0  # the covariance trust region's step
+    alpha_mu_max: float = 100.0  # cap of alpha_mu
+    alpha_sigma_max: float = 10000.0  # cap of alpha_sigma
     min_std: float = 1e-4  # floor added to the diagonal of L [ours]
 
     def __post_init__(self) -> None:

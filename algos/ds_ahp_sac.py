@@ -295,12 +295,12 @@ class DSAHPSACConfig(MultiplierSettings):
     actor_hidden: tuple[int, ...] = (128, 128)  # actor MLP widths
     critic_hidden: tuple[int, ...] = (64, 64)  # each of the four Q networks' MLP widths
     activation: str = "relu"  # hidden activation of every MLP [ours]
-    actor_lr: float = 3e-4
+    actor_lr: float = 3e-4  # Adam learning rate of the actor
     critic_lr: float = 3e-4  # Adam learning rate of both critic streams
-    alpha_lr: float = 3e-4
+    alpha_lr: float = 3e-4  # Adam learning rate of log_alpha
     gamma: float = 0.99  # discount, of both streams
     tau: float = 0.005  # polyak rate of both streams' targets (4.2f)
-    batch_size: int = 256
+    batch_size: int = 256  # mini-batch size
     warmup_steps: int = 1000  # env steps of uniform random actions before learning
     update_every: int = 4  # env steps between gradient updates after the warm-up
     gradient_steps: int = 1  # gradient steps each time an update is due [ours]
@@ -308,7 +308,7 @@ class DSAHPSACConfig(MultiplierSettings):
     initial_alpha: float = 1.0  # [ours, as SAC]
     target_entropy: float | None = None  # None means -|A|
     log_std_min: float = LOG_STD_MIN  # [ours]
-    log_std_max: float = LOG_STD_MAX
+    log_std_max: float = LOG_STD_MAX  # its upper clamp
 
     # -- the critic (4.2a-d) --
     critic: str = "dual-stream"  # "dual-stream" | "single-stream-lagrangian" (no-ds)

@@ -1,6 +1,7 @@
 """`suite`: list what is registered, run jobs into the results store, write the leaderboard.
 
     suite list
+    suite show ALGO|TASK
     suite run --task nav2d --algo sac --seeds 0-4 [--episodes N] [--cost-limit D] [--db PATH]
               [--workers K]
     suite run --protocol main [--dry-run] [--backend ray [--address ADDR]]
@@ -79,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     commands.add_parser("list", help="list tasks, algorithms and variants")
+    show = commands.add_parser(
+        "show", help="an algorithm's config keys (type, default, meaning) or a task's spec")
+    show.add_argument("name", help="an algorithm or task id (see `suite list`)")
 
     run = commands.add_parser("run", help="train algorithms on tasks over seeds into the store")
     _add_selection(run)
@@ -362,6 +366,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if args.command == "list":
             command_list()
+            return 0
+        if args.command == "show":
+            from suite.show import show
+
+            print(show(args.name))
             return 0
         if args.command == "run":
             return command_run(args)

@@ -67,7 +67,7 @@ class SACConfig:
     initial_alpha: float = 1.0  # alpha at the start [ours, as Stable-Baselines3]
     target_entropy: float | None = None  # H_target; None means -|A|
     log_std_min: float = LOG_STD_MIN  # clamp of the actor's log-std [ours]
-    log_std_max: float = LOG_STD_MAX
+    log_std_max: float = LOG_STD_MAX  # its upper clamp
     buffer_capacity: int = DEFAULT_CAPACITY  # replay capacity (FIFO)
 
     def __post_init__(self) -> None:
