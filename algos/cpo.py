@@ -111,7 +111,7 @@ from algos.common.conjugate_gradient import (
 )
 from algos.common.flat import FlatParameters, flat_adam, flat_step
 from algos.common.lagrange import constraint_measure
-from algos.common.networks import ActionScale
+from algos.common.networks import ActionScale, check_activation
 from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork, policy_kl
 from algos.common.rollout_buffer import (
     RolloutCollector,
@@ -346,6 +346,7 @@ class CPOConfig:
     max_grad_norm: float = 0.5  # gradient-norm clip of the value networks [ours]
 
     def __post_init__(self) -> None:
+        check_activation(self.activation)
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not 0.0 <= self.gae_lambda <= 1.0:

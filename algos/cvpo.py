@@ -153,6 +153,7 @@ from algos.common.networks import (
     Activation,
     Linear,
     TwinQ,
+    check_activation,
     mlp,
     target_copy,
 )
@@ -243,6 +244,7 @@ class CVPOConfig:
     min_std: float = 1e-4  # floor added to the diagonal of L [ours]
 
     def __post_init__(self) -> None:
+        check_activation(self.activation)
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not 0.0 < self.tau <= 1.0:

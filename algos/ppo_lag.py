@@ -71,7 +71,7 @@ from algos.common.lagrange import (
     make_multiplier,
     step_on_episodes,
 )
-from algos.common.networks import ActionScale
+from algos.common.networks import ActionScale, check_activation
 from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork
 from algos.common.rollout_buffer import (
     RolloutCollector,
@@ -161,6 +161,7 @@ class PPOLagConfig(MultiplierSettings):
     normalize_advantage: bool = True  # normalise the combined advantage (4.4c) [ours]
 
     def __post_init__(self) -> None:
+        check_activation(self.activation)
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not 0.0 <= self.gae_lambda <= 1.0:

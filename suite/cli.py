@@ -311,7 +311,7 @@ def command_status(args: argparse.Namespace) -> int:
 
 def command_leaderboard(args: argparse.Namespace) -> int:
     from leaderboard.build import build_leaderboard, build_protocol_leaderboard
-    from suite.registry import PROTOCOLS
+    from suite.registry import PROTOCOLS, TASKS
     from suite.runner import check_cost_limit
     from suite.store import ResultsStore
 
@@ -322,6 +322,9 @@ def command_leaderboard(args: argparse.Namespace) -> int:
     protocol = PROTOCOLS.get(args.protocol) if args.protocol else None
     if protocol is not None and args.task:
         raise SuiteError("--protocol names its own tasks; drop --task")
+    tasks = _split(args.task) if args.task else None
+    for task_id in tasks or ():
+        TASKS.get(task_id)  # an unknown id is one line naming the known ones
     # Checked before the stores are opened: a bad value is one line (a ConfigError), exit 2.
     cost_limit = None if args.cost_limit is None else check_cost_limit(args.cost_limit)
     with ExitStack() as stack:
@@ -329,10 +332,7 @@ def command_leaderboard(args: argparse.Namespace) -> int:
         if protocol is not None:
             files = build_protocol_leaderboard(stores, protocol, args.out, cost_limit)
         else:
-            files = build_leaderboard(
-                stores, args.out, _split(args.task) if args.task else None,
-                cost_limit=cost_limit,
-            )
+            files = build_leaderboard(stores, args.out, tasks, cost_limit=cost_limit)
     print(files.text)
     print(f"wrote {files.markdown}, {files.csv}, {files.html}"
           + "".join(f", {path}" for path in files.plots))

@@ -53,14 +53,55 @@ def _coerce(value: Any, hint: Any, key: str, config_class: type) -> Any:
     if hint is bool and isinstance(parsed, bool):
         return parsed
     if origin is tuple and isinstance(parsed, list):
-        return tuple(parsed)
+        converted = _tuple_of(parsed, hint)
+        if converted is not None:
+            return converted
     if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
         return parsed
-    if isinstance(parsed, str) and hint not in (int, float, bool):
+    if isinstance(parsed, str) and hint not in (int, float, bool) and origin is not tuple:
         return parsed
+    expected = getattr(hint, "__name__", None) if origin is None else None
     raise ConfigError(
-        f"{config_class.__name__}.{key} expects {getattr(hint, '__name__', hint)}, got {value!r}"
+        f"{config_class.__name__}.{key} expects {expected or _describe(hint)}, got {value!r}"
     )
+
+
+def _describe(hint: Any) -> str:
+    """'a list of int', 'a list of lists of float' for tuple hints; the hint otherwise."""
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        inner = args[0] if args else Any
+        if typing.get_origin(inner) is tuple:
+            return "a list of " + _describe(inner).replace("a list of", "lists of", 1)
+        return f"a list of {getattr(inner, '__name__', inner)} (JSON, e.g. [1, 2])"
+    return str(hint)
+
+
+def _tuple_of(items: list, hint: Any) -> tuple | None:
+    """``items`` as the tuple ``hint`` names (tuple[int, ...], tuple[tuple[float, ...], ...]),
+    or None where an element has the wrong type."""
+    args = typing.get_args(hint)
+    element_hints = [args[0]] * len(items) if len(args) == 2 and args[1] is Ellipsis else args
+    if len(element_hints) != len(items):
+        return None
+    converted = []
+    for item, element_hint in zip(items, element_hints):
+        if isinstance(item, bool):
+            return None
+        if element_hint is int and isinstance(item, int):
+            converted.append(item)
+        elif element_hint is float and isinstance(item, (int, float)):
+            converted.append(float(item))
+        elif typing.get_origin(element_hint) is tuple and isinstance(item, list):
+            inner = _tuple_of(item, element_hint)
+            if inner is None:
+                return None
+            converted.append(inner)
+        elif element_hint in (Any, str) and isinstance(item, str):
+            converted.append(item)
+        else:
+            return None
+    return tuple(converted)
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:

@@ -149,11 +149,15 @@ class ResultsStore:
             connection.executescript(SCHEMA)
             _add_missing_columns(connection)
             connection.commit()
-        except (sqlite3.Error, OSError) as error:
+        except sqlite3.DatabaseError as error:
+            if not _is_corrupt(error):
+                raise _unwritable(path, error) from error
             raise SuiteError(
-                f"cannot open the results database {str(path)!r} for writing ({error}); "
-                "pass --db with a path in a writable directory"
+                f"{str(path)!r} is not a results database ({error}): pass --db with the path "
+                "of a database `suite run` wrote, or a new path to start one"
             ) from error
+        except (sqlite3.Error, OSError) as error:
+            raise _unwritable(path, error) from error
         return cls(connection, path)
 
     def close(self) -> None:
@@ -365,6 +369,19 @@ class ResultsStore:
             driver=values["driver"],
             execution=values["execution"],
         )
+
+
+def _is_corrupt(error: sqlite3.DatabaseError) -> bool:
+    """SQLite's words for a file that is not (or no longer) a database."""
+    message = str(error).lower()
+    return "not a database" in message or "malformed" in message
+
+
+def _unwritable(path: Path, error: Exception) -> SuiteError:
+    return SuiteError(
+        f"cannot open the results database {str(path)!r} for writing ({error}); "
+        "pass --db with a path in a writable directory"
+    )
 
 
 def driver_id() -> str:

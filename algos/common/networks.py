@@ -53,6 +53,15 @@ _LOG_2 = math.log(2.0)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
+def check_activation(activation: str) -> None:
+    """A config's activation name is one of ACTIVATIONS (checked when the config is built,
+    so a bad ``--set activation=...`` fails before any job starts)."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(
+            f"activation must be one of {', '.join(sorted(ACTIVATIONS))}, got {activation!r}"
+        )
+
+
 def _activation_factory(activation: Activation) -> Callable[[], nn.Module]:
     if isinstance(activation, str):
         try:

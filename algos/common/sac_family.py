@@ -34,6 +34,7 @@ from algos.common.networks import (
     ActionScale,
     SquashedGaussianActor,
     TwinQ,
+    check_activation,
     target_copy,
 )
 from algos.common.seeding import derive_seed, load_streams_state, streams_state, torch_generator
@@ -71,6 +72,7 @@ class SACConfig:
     buffer_capacity: int = DEFAULT_CAPACITY  # replay capacity (FIFO)
 
     def __post_init__(self) -> None:
+        check_activation(self.activation)
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         if not 0.0 < self.tau <= 1.0:
