@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections import Counter
 from collections.abc import Sequence
 from contextlib import ExitStack
 from dataclasses import replace
@@ -248,10 +249,7 @@ def command_run(args: argparse.Namespace) -> int:
                 seed_batch=args.seed_batch,
             )
         except KeyboardInterrupt:
-            progress.message(
-                f"interrupted: finished runs are saved in {args.db}, the others checkpointed; "
-                "rerun the same command to finish only what is missing"
-            )
+            progress.message(interrupted_message(args.db, resolved, store, options))
             return 130
     print(
         f"{len(summary.finished)} run(s) finished, {len(summary.skipped)} already done, "
@@ -260,6 +258,27 @@ def command_run(args: argparse.Namespace) -> int:
         + (f" --protocol {args.protocol}" if args.protocol else "")
     )
     return 1 if summary.failed else 0
+
+
+def interrupted_message(db: str, resolved: list, store, options) -> str:
+    """What an interrupted `suite run` kept: finished runs, and which of the others resume
+    from a checkpoint (only those that reached one) or start again."""
+    from suite.checkpoints import CheckpointDir
+
+    unfinished = [item for item in resolved if (run := store.find(item.key)) is None
+                  or run.status != "done"]
+    checkpoints = CheckpointDir(options.checkpoint_dir) if options.checkpoint_dir else None
+    resumable = sum(
+        checkpoints is not None and checkpoints.episodes(item.key) is not None
+        for item in unfinished
+    )
+    kept = (
+        f"{resumable} of the {len(unfinished)} unfinished resume from a checkpoint, the "
+        "others start again" if resumable else
+        f"none of the {len(unfinished)} unfinished had reached a checkpoint; they start again"
+    )
+    return (f"interrupted: finished runs are saved in {db}; {kept}. Rerun the same command "
+            "to finish only what is missing")
 
 
 def make_executor(args: argparse.Namespace, options):
@@ -281,7 +300,7 @@ def command_status(args: argparse.Namespace) -> int:
     from suite.checkpoints import default_checkpoint_dir
     from suite.registry import PROTOCOLS
     from suite.runner import resolve
-    from suite.status import job_statuses, render_statuses
+    from suite.status import STATES, job_statuses, render_statuses, run_state
     from suite.store import ResultsStore
 
     if not Path(args.db).exists():
@@ -302,9 +321,10 @@ def command_status(args: argparse.Namespace) -> int:
                 print(render_statuses(statuses, f"protocol {protocol.id}").splitlines()[0])
                 shown = True
         runs = store.runs(status=None)
-        counts = {state: sum(run.status == state for run in runs) for state in ("done", "failed")}
-        print(("" if not shown else "\n") + f"{args.db}: {len(runs)} run(s) in all, "
-              f"{counts['done']} done, {counts['failed']} failed. Details: suite status "
+        counts = Counter(run_state(run) for run in runs)
+        states = ", ".join(f"{counts[state]} {state}" for state in STATES if counts[state])
+        print(("" if not shown else "\n") + f"{args.db}: {len(runs)} run(s) in all"
+              + (f", {states}" if states else "") + ". Details: suite status "
               "--protocol P, or --task T --algo A")
     return 0
 

@@ -73,8 +73,9 @@ def show_algorithm(algorithm_id: str) -> str:
 
     entry = ALGORITHMS.get(algorithm_id)
     config_class = entry.load_config()
-    lines = [f"{entry.id}: {entry.description}", f"config {config_class.__module__}."
-             f"{config_class.__name__} (set a key with --set KEY=VALUE):"]
+    qualified = f"{config_class.__module__}.{config_class.__name__}"
+    lines = [f"{entry.id}: {entry.description}",
+             f"config {qualified} (set a key with --set KEY=VALUE):"]
     lines += _columns([("key", "type", "default", "what"), *config_rows(config_class)])
     lines.append("variants (overrides of the defaults; --variant NAME):")
     for name in entry.variant_names():

@@ -48,7 +48,7 @@ def job_statuses(
     statuses = []
     for item in resolved:
         row = store.find(item.key)
-        state = _state(row, now)
+        state = run_state(row, now)
         resume_at = None
         if checkpoints is not None and state in ("interrupted", "running", "queued", "missing"):
             resume_at = checkpoints.episodes(item.key)
@@ -65,7 +65,9 @@ def job_statuses(
     return statuses
 
 
-def _state(row: RunRow | None, now: float) -> str:
+def run_state(row: RunRow | None, now: float | None = None) -> str:
+    """One of STATES for a stored run (``missing`` where there is none)."""
+    now = time.time() if now is None else now
     if row is None:
         return "missing"
     if row.status in ("done", "failed"):

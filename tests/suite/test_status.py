@@ -46,3 +46,37 @@ def test_a_run_whose_driver_process_is_gone_is_interrupted(tmp_path):
                                       (f"{host}:{2**22 + 12345}", run_id))
         (status,) = job_statuses([item], store)
         assert status.state == "interrupted"
+
+
+def test_the_store_summary_counts_interrupted_and_running_runs(tmp_path, capsys):
+    from suite.cli import main
+
+    jobs = [resolve(Job("nav2d", "random", seed, episodes=4)) for seed in range(3)]
+    db = tmp_path / "r.db"
+    with ResultsStore.open(db) as store:
+        interrupted, running, done = (_start(store, item) for item in jobs)
+        store.heartbeat({running: 2})
+        with store._connection:  # its heartbeat long past: its `suite run` is gone
+            store._connection.execute("UPDATE runs SET heartbeat_at=? WHERE run_id=?",
+                                      (time.time() - 2 * STALE_SECONDS, interrupted))
+        store.finish_run(done, [], [], wall_seconds=1.0, env_steps=0)
+    assert main(["status", "--db", str(db)]) == 0
+    assert "3 run(s) in all, 1 done, 1 running, 1 interrupted." in capsys.readouterr().out
+
+
+def test_an_interrupted_grid_says_which_runs_can_resume(tmp_path):
+    from suite.checkpoints import CheckpointDir
+    from suite.cli import interrupted_message
+    from suite.rollout import TrainResult, TrainState
+    from suite.runner import RunOptions
+
+    jobs = [resolve(Job("nav2d", "random", seed, episodes=4)) for seed in range(3)]
+    options = RunOptions(checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_every=2)
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        store.finish_run(_start(store, jobs[0]), [], [], wall_seconds=1.0, env_steps=0)
+        text = interrupted_message("r.db", jobs, store, options)
+        assert "none of the 2 unfinished had reached a checkpoint; they start again" in text
+        state = TrainState(TrainResult(), env_rng={})
+        CheckpointDir(options.checkpoint_dir).save(jobs[1].key, "v", {}, state)
+        text = interrupted_message("r.db", jobs, store, options)
+        assert "1 of the 2 unfinished resume from a checkpoint, the others start again" in text
