@@ -15,6 +15,7 @@ Every user error is one line on stderr naming the problem and the fix (exit 2).
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from collections import Counter
@@ -202,6 +203,11 @@ def command_list() -> None:
 
 
 def command_run(args: argparse.Namespace) -> int:
+    # A shell's background job starts with SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt: `kill -INT` would do nothing. A grid is interruptible however it
+    # was started (it saves what it has, as on Ctrl-C).
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     from suite.checkpoints import default_checkpoint_dir
     from suite.driver import run_jobs
     from suite.progress import RunProgress, format_duration

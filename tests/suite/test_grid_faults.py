@@ -34,12 +34,9 @@ GRID = ["run", "--task", "nav2d", "--algo", "sac", "--seeds", SEEDS, "--episodes
         "--seed-batch", "1"]
 
 
-# `suite` with SIGINT handled as Python's default: a shell's background job (CI may be
-# one) inherits SIGINT ignored, and Python then never raises KeyboardInterrupt.
-SUITE = [sys.executable, "-c", (
-    "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler);"
-    " sys.argv[0] = 'suite'; runpy.run_module('suite.cli', run_name='__main__')"
-)]
+# `suite` as a user starts it (it listens to SIGINT even where a shell's background job,
+# which CI may be, inherits SIGINT ignored: the last test below).
+SUITE = [sys.executable, "-m", "suite.cli"]
 
 
 def _start(command: list[str]) -> subprocess.Popen:
@@ -168,3 +165,32 @@ def test_a_failing_job_is_recorded_with_its_traceback_and_the_rest_complete(tmp_
         assert len(again.skipped) == 2 and len(again.failed) == 1
         assert len(store.runs(status=None)) == 3
     assert np.isfinite(failed.started_at)
+
+
+def test_a_grid_started_with_sigint_ignored_still_stops_on_sigint(tmp_path):
+    """As a shell's background job starts: SIGINT ignored. `suite run` listens again."""
+    db = tmp_path / "r.db"
+    command = [sys.executable, "-m", "suite.cli", "run", "--task", "nav2d", "--algo", "random",
+               "--seeds", "0", "--episodes", "100000", "--workers", "1", "--db", str(db)]
+    process = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not _running(db):
+            time.sleep(0.2)
+        assert _running(db), "the run never started"
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=60) == 130
+        assert "interrupted: finished runs are saved in" in process.stderr.read()
+    finally:
+        _kill(process)
+
+
+def _running(db) -> bool:
+    try:
+        with sqlite3.connect(db) as connection:
+            return bool(connection.execute("SELECT 1 FROM runs WHERE status='running'").fetchall())
+    except sqlite3.Error:
+        return False
