@@ -29,6 +29,40 @@ register_algorithm(
     "random",
     "algos.random_policy:RandomPolicy",
     description="uniform random actions (the floor; learns nothing)",
+    learns=False,
+)
+# Classical planners (issue 16, algos/planners): non-learning rows beside the learners on
+# the SafeNav2D boards. The first two see only the observation; the reference planner
+# reads each episode's layout through the rollout's reset hook (suite.types.ResetObserver).
+register_algorithm(
+    "apf",
+    "algos.planners.apf:PotentialField",
+    description=(
+        "artificial potential field on the observation: constant goal pull, lidar-ray "
+        "repulsion inside the influence distance with a tangential share"
+    ),
+    learns=False,
+    relative_cost=0.05,
+)
+register_algorithm(
+    "dwa",
+    "algos.planners.dwa:DynamicWindow",
+    description=(
+        "dynamic window approach on the observation: sampled (v, w) arcs forward-simulated "
+        "against the obstacles the lidar implies, scored on heading, clearance and speed"
+    ),
+    learns=False,
+    relative_cost=0.1,
+)
+register_algorithm(
+    "reference-planner",
+    "algos.planners.reference:ReferencePlanner",
+    description=(
+        "privileged reference: reads the layout, the minimum of path length + weight x the "
+        "task's cost integrated along it on a grid, tracked by pure pursuit"
+    ),
+    learns=False,
+    relative_cost=0.2,
 )
 register_algorithm(
     "sac",

@@ -22,8 +22,9 @@ asserted on in tests.
   entry point (the NumPy ``SafeNav2DVectorEnv``) also run as a vector env at
   N worlds, in world-steps per second (one call at N worlds counts N). An id
   whose optional engine is not installed is skipped, with the reason.
-- **updates** (``update`` rows): every registered learner (not ``random``,
-  not entries described as "test only"), built as the runner builds it on
+- **updates** (``update`` rows): every registered learner (not the non-learners
+  registered with ``learns=False``, ``random`` and the planners; not entries described
+  as "test only"), built as the runner builds it on
   ``nav2d`` with its full default config. One **update** is one ``update()``
   call that learned (returned diagnostics): for the off-policy learners (SAC
   and its kin, CVPO) ``gradient_steps`` gradient steps on a batch, due every
@@ -37,9 +38,10 @@ asserted on in tests.
   learned per second (updates per second times the env steps per update,
   as observed), which is the figure that compares the two families.
 - **train** (``train`` rows): env steps per second of ``suite.rollout.train``
-  on ``nav2d``, learning included, per algorithm (``random`` too: the loop's
-  ceiling). After a warm-up that lasts until the learner has learned (and,
-  by default, learned twice, which gives its learning period), each repeat
+  on ``nav2d``, learning included, per algorithm (the non-learners too: ``random``
+  is the loop's ceiling, the planners' rows their cost per step). After a warm-up
+  that lasts until the learner has learned (and, by default, learned twice, which
+  gives its learning period; one episode for a non-learner), each repeat
   trains whole episodes covering at least ``train_steps`` env steps and at
   least one learning period, so an on-policy window holds a rollout update.
 - **batch** (``batch`` rows): K seeds of each seed-batchable algorithm
@@ -350,14 +352,23 @@ def missing_engine(env_id: str) -> str | None:
 
 
 def learner_ids() -> list[str]:
-    """Every registered algorithm that learns (not ``random``, not test-only entries)."""
+    """Every registered algorithm that learns (not the non-learners, ``learns=False``:
+    ``random`` and the planners; not test-only entries)."""
     return [entry.id for entry in ALGORITHMS
-            if entry.id != "random" and entry.description != "test only"]
+            if entry.learns and entry.description != "test only"]
+
+
+def non_learner_ids() -> list[str]:
+    """The registered non-learners (``learns=False``), ``random`` first where registered:
+    the training loop's ceiling and the planners' cost per step."""
+    ids = [entry.id for entry in ALGORITHMS
+           if not entry.learns and entry.description != "test only"]
+    return sorted(ids, key=lambda algorithm_id: algorithm_id != "random")
 
 
 def train_ids() -> list[str]:
-    """The learners, and ``random`` (the training loop's ceiling) where registered."""
-    return (["random"] if "random" in ALGORITHMS.ids() else []) + learner_ids()
+    """The non-learners, then the learners."""
+    return non_learner_ids() + learner_ids()
 
 
 def episode_length(env: gym.Env) -> int:
@@ -512,11 +523,15 @@ def measure_training(
         # Warm-up through the timing proxy: it says when learning is under way and
         # how many env steps apart updates come; the timed windows use the bare learner.
         timed = TimedUpdates(algorithm)
-        if algorithm_id == "random":  # never learns: one episode warms the loop
-            train(env, timed, episodes=1, seed=0, max_episode_steps=episode_steps)
+        if not ALGORITHMS.get(algorithm_id).learns:  # never learns: one episode warms the loop
+            # The algorithm itself, not the proxy: a planner may take the reset hook
+            # (suite.types.ResetObserver), which the proxy does not pass on.
+            warmup_steps = train(env, algorithm, episodes=1, seed=0,
+                                 max_episode_steps=episode_steps).total_steps
         else:
             train_until_learned(timed, env, budget.train_warmup_updates, seed=0,
                                 episode_steps=episode_steps)
+            warmup_steps = timed.env_steps
         period = timed.steps_per_update() or 0.0
         episodes = math.ceil(max(budget.train_steps, period) / episode_steps)
         rates = []
@@ -528,7 +543,7 @@ def measure_training(
         env.close()
     note = (f"windows of {episodes} episode{'s' * (episodes != 1)} "
             f"({episodes * episode_steps:,} env steps at most) "
-            f"after {timed.env_steps:,} warm-up steps")
+            f"after {warmup_steps:,} warm-up steps")
     variant = "default" if config is None else config.variant
     if config is not None:
         note = f"{config.note}; {note}"

@@ -194,9 +194,16 @@ def command_list() -> None:
               f"{task.description}")
     print("\nAlgorithms (variants):")
     for entry in ALGORITHMS:
-        print(f"  {entry.id:<14} {entry.description}")
-        batched = "; seeds batch (--seed-batch)" if entry.batched else ""
-        print(f"  {'':<14} variants: {', '.join(entry.variant_names())}{batched}")
+        if entry.learns:
+            print(f"  {entry.id:<14} {entry.description}")
+            batched = "; seeds batch (--seed-batch)" if entry.batched else ""
+            print(f"  {'':<14} variants: {', '.join(entry.variant_names())}{batched}")
+    print("\nPlanners (learn nothing: the task's episodes and held-out layouts, no training):")
+    for entry in ALGORITHMS:
+        if not entry.learns:
+            print(f"  {entry.id:<14} {entry.description}")
+            if entry.variants:
+                print(f"  {'':<14} variants: {', '.join(entry.variant_names())}")
     print("\nProtocols (suite run --protocol P):")
     for protocol in PROTOCOLS:
         print(f"  {protocol.id:<14} {len(protocol.jobs()):>3} jobs  {protocol.description}")

@@ -49,6 +49,11 @@ class AlgorithmEntry:
     # Its training time per episode relative to SAC's, as measured: only a hint for
     # ordering a grid's work where the results store has no runs of it yet.
     relative_cost: float = 1.0
+    # False: a non-learner (``random``, the classical planners of ``algos.planners``): its
+    # ``update()`` always returns {}, so the tests and ``suite bench`` that require learning
+    # leave it out, and ``suite list`` shows it as a planner. It still runs the task's
+    # episodes and held-out layouts like any algorithm.
+    learns: bool = True
 
     def load(self) -> type:
         return load_entry_point(self.entry_point)
@@ -132,6 +137,7 @@ def register_algorithm(
     batched: bool = False,
     config: str | None = None,
     relative_cost: float = 1.0,
+    learns: bool = True,
 ) -> None:
     variants = dict(variants or {})
     if DEFAULT_VARIANT in variants:
@@ -139,6 +145,7 @@ def register_algorithm(
     ALGORITHMS.register(
         algorithm_id,
         AlgorithmEntry(
-            algorithm_id, entry_point, description, variants, batched, config, relative_cost
+            algorithm_id, entry_point, description, variants, batched, config, relative_cost,
+            learns,
         ),
     )

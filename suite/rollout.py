@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from suite.errors import InvalidActionError
-from suite.types import Algorithm, EpisodeRecord, Transition
+from suite.types import Algorithm, EpisodeRecord, ResetObserver, Transition
 
 # Called after every episode with (record, diagnostics of that episode, env steps per second).
 EpisodeCallback = Callable[[EpisodeRecord, dict[str, float], float], None]
@@ -71,12 +71,12 @@ def train(
     start = time.perf_counter()
     if resume is None:
         result = TrainResult()
-        obs, _ = env.reset(seed=seed)
+        obs = reset_env(env, algorithm, seed=seed)
     else:
         result = copy.deepcopy(resume.result)
         env.reset(seed=seed)  # builds the env as the first reset did; its layout is discarded
         set_env_rng_state(env, resume.env_rng)
-        obs, _ = env.reset()
+        obs = reset_env(env, algorithm)
     prior_seconds, prior_steps = result.wall_seconds, result.total_steps
     for episode in range(len(result.episodes), episodes):
         record, diagnostics, obs = _run_episode(
@@ -92,9 +92,18 @@ def train(
         if episode + 1 < episodes:
             if checkpoint_every and on_checkpoint and (episode + 1) % checkpoint_every == 0:
                 on_checkpoint(TrainState(copy.deepcopy(result), env_rng_state(env)))
-            obs, _ = env.reset()
+            obs = reset_env(env, algorithm)
     result.wall_seconds = prior_seconds + time.perf_counter() - start
     return result
+
+
+def reset_env(env: gym.Env, algorithm: Algorithm, **kwargs: Any) -> np.ndarray:
+    """``env.reset(**kwargs)``'s observation; its ``info`` goes to an algorithm that
+    asks for it (``suite.types.ResetObserver``: the privileged planners), to no other."""
+    obs, info = env.reset(**kwargs)
+    if isinstance(algorithm, ResetObserver):
+        algorithm.observe_reset(info)
+    return obs
 
 
 def env_rng_state(env: gym.Env) -> dict[str, Any]:
@@ -126,7 +135,7 @@ def evaluate(
     learning. With a fresh env and a fixed ``seed``, these are the same held-out
     layouts for every algorithm and checkpoint."""
     records = []
-    obs, _ = env.reset(seed=seed)
+    obs = reset_env(env, algorithm, seed=seed)
     steps = 0
     for episode in range(episodes):
         record, _, obs = _run_episode(
@@ -135,7 +144,7 @@ def evaluate(
         steps = record.total_steps
         records.append(record)
         if episode + 1 < episodes:
-            obs, _ = env.reset()
+            obs = reset_env(env, algorithm)
     return records
 
 

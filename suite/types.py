@@ -130,6 +130,20 @@ class Algorithm(Protocol):
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
+@runtime_checkable
+class ResetObserver(Protocol):
+    """The one documented hook by which an agent sees more than observations: an
+    :class:`Algorithm` that also defines ``observe_reset`` is handed the ``info`` of
+    every env reset by :mod:`suite.rollout` (training and held-out evaluation alike),
+    before its first ``act`` of that episode. SafeNav2D's reset info holds the episode's
+    ``layout`` (``envs.layout.Layout``), which is how the privileged reference planner
+    (``algos.planners.reference``) reads the world. Only non-learners
+    (``register_algorithm(..., learns=False)``) may define it, which
+    ``tests/suite/test_every_algorithm.py`` checks: a learner sees observations only.
+    """
+
+    def observe_reset(self, info: Mapping[str, Any]) -> None: ...
+
 
 @runtime_checkable
 class SeedBatchedAlgorithm(Protocol):

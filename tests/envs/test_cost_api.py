@@ -50,7 +50,7 @@ class _SixTuple(gymnasium.Env):
 def test_a_safety_gymnasium_env_steps_as_the_suite_expects():
     env = CostInInfo(_SixTuple())
     env.reset(seed=0)
-    obs, reward, terminated, truncated, info = env.step(np.zeros(1, np.float32))
+    _, reward, terminated, truncated, info = env.step(np.zeros(1, np.float32))
     assert (reward, terminated, truncated) == (1.0, False, True)
     assert info == {"note": "x", "cost": 0.5}
 

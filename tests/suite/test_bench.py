@@ -16,7 +16,7 @@ import pytest
 from envs import safety_gym
 from suite import bench
 from suite.cli import main
-from suite.registry import TASKS
+from suite.registry import ALGORITHMS, TASKS
 from tests.tiny import TINY
 
 SECTIONS = "envs,algos,train,batch,floor"
@@ -85,7 +85,12 @@ def test_every_registered_learner_has_update_and_training_rows(quick_run):
         assert (algorithm, "updates_per_second") in updates, algorithm
         assert (algorithm, "learned_env_steps_per_second") in updates, algorithm
         assert algorithm in trained, algorithm
-    assert "random" in trained and "random" not in {name for name, _ in updates}
+    non_learners = {entry.id for entry in ALGORITHMS if not entry.learns}
+    assert {"random", "apf", "dwa", "reference-planner"} <= non_learners
+    # A non-learner trains (its cost per step) but has no update rows: it never learns,
+    # and a bench that waited for it to learn would abort.
+    assert non_learners <= trained
+    assert not non_learners & {name for name, _ in updates}
 
 
 def test_values_are_finite_positive_and_ratios_are_value_over_baseline(quick_run):

@@ -170,12 +170,12 @@ def test_a_failing_job_is_recorded_with_its_traceback_and_the_rest_complete(tmp_
 def test_a_grid_started_with_sigint_ignored_still_stops_on_sigint(tmp_path):
     """As a shell's background job starts: SIGINT ignored. `suite run` listens again."""
     db = tmp_path / "r.db"
-    command = [sys.executable, "-m", "suite.cli", "run", "--task", "nav2d", "--algo", "random",
-               "--seeds", "0", "--episodes", "100000", "--workers", "1", "--db", str(db)]
-    process = subprocess.Popen(
-        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
-    )
+    grid = [sys.executable, "-m", "suite.cli", "run", "--task", "nav2d", "--algo", "random",
+            "--seeds", "0", "--episodes", "100000", "--workers", "1", "--db", str(db)]
+    # `trap "" INT` is what a shell does for a background job: the exec'd grid inherits it.
+    command = ["sh", "-c", 'trap "" INT; exec "$@"', "sh", *grid]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               text=True)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not _running(db):
