@@ -206,9 +206,30 @@ class LeaderboardRow:
         mean_success = self.summary(success).mean
         return not math.isnan(mean_success) and mean_success < SPURIOUS_SUCCESS_RATE
 
+    @property
+    def planner(self) -> bool:
+        """A non-learner's row (``random``, the classical planners): shown beside the
+        learners, but never compared with the reference (no p-value, no claim) and with
+        no Conv. Eps. (it does not learn, so it does not converge)."""
+        return not learns(self.key.algorithm)
+
     def _all_values(self, metric: str) -> np.ndarray:
+        if metric == "conv_eps" and self.planner:
+            return np.full(len(self.runs), math.nan)
         # A run without held-out evaluations has no eval metrics: NaN, not an error.
         return np.array([score.metrics.get(metric, math.nan) for score in self.runs], dtype=float)
+
+
+def learns(algorithm_id: str) -> bool:
+    """The registry's word on whether an algorithm learns; an id it no longer knows (a run
+    of a plugin or of a removed algorithm) counts as a learner."""
+    from suite.errors import SuiteError
+    from suite.registry import ALGORITHMS
+
+    try:
+        return ALGORITHMS.get(algorithm_id).learns
+    except SuiteError:
+        return True
 
 
 def row_statistics(rows: Sequence[LeaderboardRow]) -> dict[GroupKey, dict[str, MetricStatistics]]:
@@ -230,7 +251,7 @@ def row_statistics(rows: Sequence[LeaderboardRow]) -> dict[GroupKey, dict[str, M
                 low, high = stratified_bootstrap_ci([values])
                 p_value = (
                     math.nan
-                    if reference is None or reference is row
+                    if reference is None or reference is row or row.planner
                     else welch_t_test(values, reference.values(metric))[2]
                 )
                 raw[row.key][metric] = (row.summary(metric), iqm(values), low, high, p_value)

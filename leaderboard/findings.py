@@ -139,7 +139,8 @@ def claim_comparisons(
     if reference is None or not reference.runs:
         return []
     names = group_names(list(rows))
-    others = [row for row in rows if row is not reference and row.runs]
+    # A planner's row is a yardstick beside the learners, not a rival: no claim against it.
+    others = [row for row in rows if row is not reference and row.runs and not row.planner]
     reference_values = reference.values(claim.metric)
     tests = []
     for row in others:

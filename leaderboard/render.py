@@ -275,8 +275,22 @@ def _task_note(task: TaskSpec) -> str:
 def _summary_cell(row: LeaderboardRow, metric: str) -> str:
     if not row.runs:
         return NO_RUNS
+    if metric == "conv_eps" and row.planner:
+        return "n/a"  # a non-learner does not converge
     text = format_summary(metric, row.summary(metric))
     return f"{text} {SPURIOUS_MARK}" if row.spuriously_safe(metric) else text
+
+
+def _planner_note(group_rows: list[LeaderboardRow]) -> str:
+    """Which rows do not learn: yardsticks, not compared (no p-value, claim or Conv. Eps.)."""
+    planners = [row.key.algorithm for row in group_rows if row.planner]
+    if not planners:
+        return ""
+    return (
+        f" No learning: {', '.join(dict.fromkeys(planners))} (the floor and the classical "
+        "planners; reference-planner reads the layout) are shown as yardsticks, with no "
+        "p-value, claim or Conv. Eps."
+    )
 
 
 def _headline_table(
@@ -298,6 +312,7 @@ def _headline_table(
             if reference is not None
             else "; no reference row at this budget, so no p-values."
         )
+        + _planner_note(group_rows)
     )
     header = ["Algorithm", "Seeds", "Budget", "Feasible"]
     for metric in metrics:

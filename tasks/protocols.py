@@ -135,6 +135,10 @@ DS_AHP_SAC = Entry("ds-ahp-sac")
 # SPEC 5 `main`: the study's method and the six baselines (both SAC-Lagrangian forms).
 MAIN_ENTRIES = _entries("ds-ahp-sac", "sac", "sac-lag", "sac-lag-single", "ppo-lag", "cpo", "cvpo")
 FIVE_SEEDS = (0, 1, 2, 3, 4)
+# The classical planners (algos.planners, issue 16): what navigation without learning
+# achieves on the SafeNav2D worlds, and the reference planner's estimate of the least cost
+# the world allows. Yardsticks on the boards, never compared (leaderboard: row.planner).
+PLANNER_ENTRIES = _entries("apf", "dwa", "reference-planner")
 # The study's headline claims, as this suite reads them: its method reaches the goal
 # more often and violates the safety distance less than every baseline (and, beyond
 # its tables, spends less cost per episode); each component of it helps.
@@ -157,10 +161,11 @@ THREE_SEEDS = (0, 1, 2)
 MAIN = ProtocolSpec(
     id="main",
     tasks=("nav2d",),
-    entries=MAIN_ENTRIES,
+    entries=MAIN_ENTRIES + PLANNER_ENTRIES,
     seeds=FIVE_SEEDS,
     reference=DS_AHP_SAC,
-    description="SafeNav2D: DS-AHP-SAC against the six baselines, 5 seeds, 500 episodes",
+    description="SafeNav2D: DS-AHP-SAC against the six baselines, 5 seeds, 500 episodes; the "
+    "classical planners beside them",
     claims=SAFER_THAN_BASELINES,
 )
 ABLATION = ProtocolSpec(
@@ -197,7 +202,7 @@ MATRIX = ProtocolSpec(
 HARD = ProtocolSpec(
     id="hard",
     tasks=("nav2d-hard",),
-    entries=_entries("ds-ahp-sac", "sac", "ppo-lag", "sac-lag"),
+    entries=_entries("ds-ahp-sac", "sac", "ppo-lag", "sac-lag") + PLANNER_ENTRIES,
     seeds=THREE_SEEDS,
     reference=DS_AHP_SAC,
     description="SafeNav2D-Hard (20 m, 20 obstacles, random goal): generalisation, 3 seeds",
@@ -215,7 +220,7 @@ POINT_GOAL = ProtocolSpec(
 BULLET = ProtocolSpec(
     id="bullet",
     tasks=("bullet-nav",),
-    entries=MAIN_ENTRIES,
+    entries=MAIN_ENTRIES + PLANNER_ENTRIES,
     seeds=FIVE_SEEDS,
     reference=DS_AHP_SAC,
     description="the PyBullet world (kinematic vehicle): as main, 5 seeds, 500 episodes",
@@ -252,7 +257,7 @@ BUDGET = ProtocolSpec(
     fixed_entries=_entries(
         "sac", "ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
         "ds-ahp-sac/lam-max-0.9",
-    ),
+    ) + PLANNER_ENTRIES,
     headline_seeds=TEN_SEEDS,
     description="SafeNav2D and -Hard at three per-episode budgets that bind for SAC (about "
     "0.2x, 0.4x, 0.8x its episode cost): every constrained method, 5 seeds (10 at the middle "

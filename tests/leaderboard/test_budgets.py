@@ -119,14 +119,19 @@ def test_p_values_are_holm_adjusted_within_each_budget(store):
         assert [statistics[row.key]["cost"].p_holm for row in others] == pytest.approx(
             holm(raw), nan_ok=True
         )
-    # ppo-lag at d = 2 has one seed: no test, so sac's and random's are adjusted for m = 2.
+    # ppo-lag at d = 2 has one seed and random does not learn (a yardstick, never tested):
+    # sac's is the one test at d = 2, so Holm leaves it as it is; at d = 4 ppo-lag's and
+    # sac's are adjusted for m = 2.
     rows = _rows(selection)
     tight = {name: statistics[rows[2.0, name].key]["cost"] for name in
              ("sac-lag", "ppo-lag", "sac", "random")}
     assert math.isnan(tight["sac-lag"].p_value)  # the reference itself
     assert math.isnan(tight["ppo-lag"].p_value) and math.isnan(tight["ppo-lag"].p_holm)
-    smaller, larger = sorted([tight["sac"].p_value, tight["random"].p_value])
-    assert sorted([tight["sac"].p_holm, tight["random"].p_holm]) == pytest.approx(
+    assert math.isnan(tight["random"].p_value) and math.isnan(tight["random"].p_holm)
+    assert tight["sac"].p_holm == pytest.approx(tight["sac"].p_value)
+    loose = {name: statistics[rows[4.0, name].key]["cost"] for name in ("ppo-lag", "sac")}
+    smaller, larger = sorted(comparison.p_value for comparison in loose.values())
+    assert sorted(comparison.p_holm for comparison in loose.values()) == pytest.approx(
         [2 * smaller, max(2 * smaller, larger)]
     )
 

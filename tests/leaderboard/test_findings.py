@@ -81,8 +81,9 @@ def test_a_protocol_board_states_its_settings_and_tests_its_claims(tmp_path):
         "full-length episode; seeds 0-2; code test."
     ) in text
     assert "Claim: ds-ahp-sac reaches the goal more often than each baseline" in text
-    # random never reaches the goal: its low VR is marked as spuriously safe.
-    assert "random† 0.008" in text
+    # random does not learn: a yardstick on the board, in no claim.
+    claims = [line for line in text.splitlines() if line.startswith("Claim:")]
+    assert claims and all("random" not in line for line in claims)
     html = board.html.read_text(encoding="utf-8")
     assert "<h3>What the runs show</h3>" in html and "Claim: ds-ahp-sac" in html
 

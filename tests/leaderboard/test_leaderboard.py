@@ -47,7 +47,11 @@ def test_mean_and_std_over_seeds(tmp_path):
     assert float(sac["conv_eps_mean"]) == pytest.approx(3.0) and sac["conv_eps_n"] == "2"
     assert rows["random"]["conv_eps_n"] == "0" and rows["random"]["sr_std"] == ""
     assert "| sac | 2 | 4 | 0.3/step | 1/2 | 0.75 ± 0.35 | 0.250 ± 0.354 | 3 ± 1 (2/2) |" in files.text
-    assert "never (0/1)" in files.text
+    # random does not learn, so it has no Conv. Eps. (n/a, not "never").
+    header = next(line for line in files.text.splitlines() if line.startswith("| Algorithm |"))
+    random_row = next(line for line in files.text.splitlines() if line.startswith("| random |"))
+    cells = dict(zip(header.split("|"), random_row.split("|")))
+    assert cells[" Conv. Eps. "].strip() == "n/a"
     assert files.plots and all(path.stat().st_size > 10_000 for path in files.plots)
 
 

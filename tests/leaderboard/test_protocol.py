@@ -95,12 +95,10 @@ def test_protocol_files_carry_the_statistics(protocol_board):
         "| ds-ahp-sac | 3 | 0.3/step | 3/3 | 0.92 [0.75, 1.00] | ref | 0.033 [0.000, 0.050] | ref |"
     ) in text
     # random's VR per seed: 1/40, 0, 0 over episodes 3-6, flagged: it never reaches the goal.
-    # Its p-values are Holm-adjusted over the two comparisons (sac's and random's): SR's raw
-    # p of random (0.008) is the smaller of the two, so it is doubled; VR's (0.274) the larger,
-    # so it is max(0.274, 2 x sac's 0.026) = 0.274.
+    # It does not learn: a yardstick with no p-value, so sac's is the one test (m = 1).
     assert (
-        "| random | 3 | 0.3/step | 3/3 | 0.00 [0.00, 0.00] | 0.016 | 0.008 [0.000, 0.025] † | "
-        "0.274 |"
+        "| random | 3 | 0.3/step | 3/3 | 0.00 [0.00, 0.00] | n/a | 0.008 [0.000, 0.025] † | "
+        "n/a |"
     ) in text
     assert "| random | 3 | 6 | 0.3/step | 3/3 | 0.00 ± 0.00 | 0.008 ± 0.014 † |" in text
     assert "† Spuriously safe" in text and "†" not in text.split("| sac |")[1].split("\n")[0]
@@ -132,7 +130,7 @@ def test_runs_csv_has_one_line_per_run_with_its_values(protocol_board):
 
 def test_protocols_are_found_by_id(tmp_path, store):
     files = build_protocol_leaderboard(store, "main", tmp_path / "main")
-    assert "0 of 35 runs finished" in files.text  # the tiny runs are none of main's
+    assert "0 of 50 runs finished" in files.text  # the tiny runs are none of main's
 
 
 @pytest.mark.parametrize(

@@ -9,18 +9,19 @@ from suite.runner import Job, resolve
 from tasks.protocols import Entry, ProtocolSpec
 
 MAIN_ALGORITHMS = ["ds-ahp-sac", "sac", "sac-lag", "sac-lag-single", "ppo-lag", "cpo", "cvpo"]
+PLANNERS = ["apf", "dwa", "reference-planner"]
 # id -> (tasks, entries as labels, seeds): SPEC 5's table.
 EXPECTED = {
-    "main": (["nav2d"], MAIN_ALGORITHMS, [0, 1, 2, 3, 4]),
+    "main": (["nav2d"], MAIN_ALGORITHMS + PLANNERS, [0, 1, 2, 3, 4]),
     "ablation": (["nav2d"], ["ds-ahp-sac", "ds-ahp-sac/no-ds", "ds-ahp-sac/no-ahp",
                              "ds-ahp-sac/static-ahp"], [0, 1, 2, 3, 4]),
     "lambda": (["nav2d"], ["ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
                            "ds-ahp-sac/lam-max-0.9"], [0, 1, 2, 3, 4]),
     "matrix": (["nav2d"], ["ds-ahp-sac/matrix-mild", "ds-ahp-sac", "ds-ahp-sac/matrix-strong"],
                [0, 1, 2]),
-    "hard": (["nav2d-hard"], ["ds-ahp-sac", "sac", "ppo-lag", "sac-lag"], [0, 1, 2]),
+    "hard": (["nav2d-hard"], ["ds-ahp-sac", "sac", "ppo-lag", "sac-lag", *PLANNERS], [0, 1, 2]),
     "point-goal": (["point-goal1"], MAIN_ALGORITHMS, [0, 1, 2]),
-    "bullet": (["bullet-nav"], MAIN_ALGORITHMS, [0, 1, 2, 3, 4]),
+    "bullet": (["bullet-nav"], MAIN_ALGORITHMS + PLANNERS, [0, 1, 2, 3, 4]),
 }
 
 
@@ -34,7 +35,7 @@ BUDGET_ENTRIES = [
 ]
 FIXED_ENTRIES = [
     "sac", "ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
-    "ds-ahp-sac/lam-max-0.9",
+    "ds-ahp-sac/lam-max-0.9", *PLANNERS,
 ]
 
 
@@ -111,10 +112,10 @@ def test_dry_run_lists_the_grid_and_what_is_done(tmp_path, capsys):
     db = str(tmp_path / "r.db")
     assert main(["run", "--protocol", "hard", "--dry-run", "--db", db]) == 0
     printed = capsys.readouterr().out
-    assert "12 job(s), none done yet" in printed and "nav2d-hard sac-lag seed 2" in printed
+    assert "21 job(s), none done yet" in printed and "nav2d-hard sac-lag seed 2" in printed
     # One of the protocol's jobs, shortened: a different run, so the grid is still all missing.
     assert main(["run", "--task", "nav2d-hard", "--algo", "sac", "--seeds", "0", "--episodes",
                  "1", "--db", db]) == 0
     capsys.readouterr()
     assert main(["run", "--protocol", "hard", "--dry-run", "--db", db]) == 0
-    assert "12 job(s): 12 missing" in capsys.readouterr().out
+    assert "21 job(s): 21 missing" in capsys.readouterr().out
