@@ -10,6 +10,15 @@ TimeLimit is registered and one rule serves the single and the vector env.
 
 from __future__ import annotations
 
+try:  # before gymnasium loads its plugins (see suite/__init__.py, which does the same)
+    from farama_notifications import notifications as _notifications
+
+    # gymnasium-robotics, installed beside Safety-Gymnasium, prints a notice about its
+    # Adroit hand envs (never used here) at every `import gymnasium`: not at `import envs`.
+    _notifications.pop("gymnasium_robotics", None)
+except ImportError:
+    pass
+
 import gymnasium
 
 _REGISTRATIONS = {

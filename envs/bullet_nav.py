@@ -62,11 +62,12 @@ import numpy as np
 
 from envs.bullet_world import BulletPhysicsParams, BulletWorld
 from envs.geometry import ray_directions
-from envs.layout import Layout
 
 # SafeNav2D's step maths, and its own handling of reset options and actions (the
 # underscored names), so that both envs move alike and accept and refuse exactly
 # the same inputs with the same messages.
+from envs.horizon import SelfTruncatingSpec
+from envs.layout import Layout
 from envs.nav2d import (
     _MIN_GOAL_DISTANCE,  # the bearing is (0, 0) on the goal, as in SafeNav2D
     SafeNav2DParams,
@@ -89,7 +90,7 @@ from suite.errors import ConfigError
 MODES = ("kinematic", "dynamic")
 
 
-class BulletSafeNavEnv(gym.Env):
+class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
     """SafeNav2D in PyBullet (SPEC 2.3) as a ``gymnasium.Env``; see the module docstring.
 
     Build with ``BulletSafeNavEnv(mode="kinematic" | "dynamic", params=...,

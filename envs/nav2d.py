@@ -90,6 +90,7 @@ from envs.geometry import (
     ray_wall_distances,
     surface_clearances,
 )
+from envs.horizon import SelfTruncatingSpec
 from envs.layout import Layout, LayoutParams, sample_layout
 from suite.config import build_config
 from suite.errors import ConfigError, InvalidActionError
@@ -721,7 +722,7 @@ def _action_columns(actions: Any, num_worlds: int) -> tuple[np.ndarray, np.ndarr
 # --------------------------------------------------------------------------
 
 
-class SafeNav2DEnv(gym.Env):
+class SafeNav2DEnv(SelfTruncatingSpec, gym.Env):
     """SafeNav2D (SPEC 2.1) as a ``gymnasium.Env``; SafeNav2D-Hard with its params (SPEC 2.2).
 
     Build with ``SafeNav2DEnv(params=..., render_mode=None | "rgb_array",
