@@ -14,3 +14,17 @@ TINY = {
     "cpo": (("rollout_length", 128), ("batch_size", 32), ("actor_hidden", (16,)),
             ("value_hidden", (16,))),
 }
+
+# Small and fast SAC-family settings for the probe envs: few parameters, an update at every
+# step and a larger tau, so a test converges in a few hundred updates.
+FAST_SAC = {
+    "actor_hidden": (32, 32),
+    "critic_hidden": (32, 32),
+    "batch_size": 32,
+    "warmup_steps": 64,
+    "update_every": 1,
+    "actor_lr": 3e-3,
+    "critic_lr": 3e-3,
+    "alpha_lr": 3e-3,
+    "tau": 0.05,
+}

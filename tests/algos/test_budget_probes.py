@@ -32,20 +32,12 @@ from suite.config import build_config
 from suite.rollout import train
 from suite.types import TaskSpec
 from tests.probe_envs import TradeoffBanditEnv
+from tests.tiny import FAST_SAC
 
 BUDGET = 0.3
 OPTIMAL_LAM = 2.0
-SMALL_OFF_POLICY = {
-    "actor_hidden": (32, 32),
-    "critic_hidden": (32, 32),
-    "batch_size": 32,
-    "warmup_steps": 64,
-    "update_every": 1,
-    "actor_lr": 3e-3,
-    "critic_lr": 3e-3,
-    "tau": 0.05,
-}
-SAC_FAMILY = {**SMALL_OFF_POLICY, "alpha_lr": 3e-3}
+SAC_FAMILY = FAST_SAC
+SMALL_OFF_POLICY = {key: value for key, value in FAST_SAC.items() if key != "alpha_lr"}
 ENTROPY_LAM = (2.0, 4.0)  # lam's range where an entropy bonus is maximised too
 
 # id: (class, config class, settings, episodes, cost tolerance, lam range or None)

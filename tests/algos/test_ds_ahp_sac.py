@@ -55,23 +55,13 @@ from suite.rollout import EpisodeTally
 from suite.types import SeedBatchedAlgorithm, TaskSpec, Transition
 from tests.probe_envs import ChainEnv, RandomLengthEnv, TradeoffBanditEnv
 from tests.states import assert_states_equal
+from tests.tiny import FAST_SAC
 from tests.tiny import TINY as TINY_SETTINGS
 
 TASK = TaskSpec(id="probe", env_id="probe", episodes=100)
 EPS = float(np.finfo(np.float32).eps)
 
-FAST = {
-    "actor_hidden": (32, 32),
-    "critic_hidden": (32, 32),
-    "batch_size": 32,
-    "warmup_steps": 64,
-    "update_every": 1,
-    "actor_lr": 3e-3,
-    "critic_lr": 3e-3,
-    "alpha_lr": 3e-3,
-    "tau": 0.05,
-    "tier_capacity": 5000,
-}
+FAST = {**FAST_SAC, "tier_capacity": 5000}
 NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}
 # For SafeNav2D smoke runs: tiny networks, a short warm-up, W recomputed often.
 TINY = {

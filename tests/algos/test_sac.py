@@ -38,6 +38,7 @@ from tests.probe_envs import (
     TwoStepEnv,
 )
 from tests.states import assert_states_equal
+from tests.tiny import FAST_SAC
 
 # Other test files import it from here under its old name.
 _assert_states_equal = assert_states_equal
@@ -46,17 +47,7 @@ TASK = TaskSpec(id="probe", env_id="probe", episodes=100)
 
 # Small and fast: the probe envs need few parameters, and updates at every
 # step with a larger tau let the tests converge in a few hundred updates.
-FAST = {
-    "actor_hidden": (32, 32),
-    "critic_hidden": (32, 32),
-    "batch_size": 32,
-    "warmup_steps": 64,
-    "update_every": 1,
-    "actor_lr": 3e-3,
-    "critic_lr": 3e-3,
-    "alpha_lr": 3e-3,
-    "tau": 0.05,
-}
+FAST = {**FAST_SAC}
 NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}
 
 

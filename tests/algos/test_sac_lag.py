@@ -39,24 +39,14 @@ from suite.registry import ALGORITHMS
 from suite.runner import Job, resolve
 from suite.types import EpisodeRecord, TaskSpec, Transition
 from tests.probe_envs import ChainEnv, TradeoffBanditEnv, constant_cost_env
+from tests.tiny import FAST_SAC
 
 TASK = TaskSpec(id="probe", env_id="probe", episodes=100)  # cost_limit 0.30 per step
 SEPARATE, SINGLE = "separate-cost-critic", "penalised-reward"
 FORMS = [SEPARATE, SINGLE]
 EPS = float(torch.finfo(torch.float32).eps)
 
-FAST = {
-    "actor_hidden": (32, 32),
-    "critic_hidden": (32, 32),
-    "batch_size": 32,
-    "warmup_steps": 64,
-    "update_every": 1,
-    "actor_lr": 3e-3,
-    "critic_lr": 3e-3,
-    "alpha_lr": 3e-3,
-    "tau": 0.05,
-    "buffer_capacity": 5000,
-}
+FAST = {**FAST_SAC, "buffer_capacity": 5000}
 NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}
 # For SafeNav2D runs: tiny networks and a short warm-up.
 TINY = {
