@@ -141,10 +141,10 @@ from algos.common.ensemble import (
     BatchedLinear,
     BatchedMLP,
     BatchedQEnsemble,
-    _activation_function,
-    _activation_name,
-    _leaves_global_rng,
+    activation_function,
+    activation_name,
     build_members,
+    leaves_global_rng,
 )
 from algos.common.flat import FlatParameters, flat_adam, flat_polyak_
 from algos.common.members import LockstepMembers, Member, StackedBatch
@@ -842,7 +842,7 @@ class BatchedCholeskyGaussianActor(nn.Module):
         return GaussianEntries(mean, scale_tril, diagonal.log().sum(dim=0))
 
     @classmethod
-    @_leaves_global_rng
+    @leaves_global_rng
     def from_actors(cls, actors: Sequence[CholeskyGaussianActor]) -> BatchedCholeskyGaussianActor:
         """Stack actors of one layout (weights copied, member k = ``actors[k]``)."""
         if not actors:
@@ -855,7 +855,7 @@ class BatchedCholeskyGaussianActor(nn.Module):
         )
         hidden = tuple(linear.out_features for linear in linears)
         obs_dim = linears[0].in_features if linears else first.mean_head.in_features
-        activation = _activation_name(first.trunk) if linears else "relu"
+        activation = activation_name(first.trunk) if linears else "relu"
         if any(actor.min_std != first.min_std for actor in actors):
             raise SuiteError("from_actors needs actors with one min_std")
         ensemble = cls(len(actors), obs_dim, first.act_dim, hidden, activation, first.min_std)
@@ -871,7 +871,7 @@ class BatchedCholeskyGaussianActor(nn.Module):
             ensemble.head.bias.copy_(torch.cat([means.bias, choleskys.bias], dim=-1))
         return ensemble
 
-    @_leaves_global_rng
+    @leaves_global_rng
     def member_actor(self, member: int) -> CholeskyGaussianActor:
         """Member ``member`` as a :class:`CholeskyGaussianActor` (weights copied)."""
         actor = CholeskyGaussianActor(
@@ -1003,7 +1003,7 @@ def _head_values(
     broadcast over its samples, so per pair only W_act clip(a) is a product.
     """
     states, samples, act_dim = actions.shape
-    function = _activation_function(activation)
+    function = activation_function(activation)
     fused_relu = activation == "relu"
     first_weight, first_bias = layers[0]
     per_state = product_into(

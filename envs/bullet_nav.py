@@ -69,16 +69,16 @@ from envs.geometry import ray_directions
 from envs.horizon import SelfTruncatingSpec
 from envs.layout import Layout
 from envs.nav2d import (
-    _MIN_GOAL_DISTANCE,  # the bearing is (0, 0) on the goal, as in SafeNav2D
+    MIN_GOAL_DISTANCE,  # the bearing is (0, 0) on the goal, as in SafeNav2D
     SafeNav2DParams,
     VehicleState,
-    _action_pair,
-    _reset_layout,
+    action_pair,
     action_space,
     build_params,
     integrate_unicycle,
     observation_space,
     render_rgb,
+    reset_layout,
     resolve_collisions,
     safety_cost,
     step_reward,
@@ -169,7 +169,7 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         world = self.bullet_world
-        layout, x, y, heading = _reset_layout(self.np_random, options, self.params)
+        layout, x, y, heading = reset_layout(self.np_random, options, self.params)
         self._layout = layout
         self._centers = layout.obstacle_centers[None]
         self._inflated_radii = (layout.obstacle_radii + self.params.vehicle_radius)[None]
@@ -188,7 +188,7 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
         if self._vehicle is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         self.bullet_world  # noqa: B018  # a closed env says so, not a Bullet error
-        action_0, action_1 = _action_pair(action)
+        action_0, action_1 = action_pair(action)
         # SPEC 2.1 mapping, as SafeNav2D's step_vehicle.
         action_0, action_1 = min(max(action_0, -1.0), 1.0), min(max(action_1, -1.0), 1.0)
         speed_fraction = (action_0 + 1.0) * 0.5
@@ -335,7 +335,7 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
         position_x, position_y = x / params.world_size, y / params.world_size
         if self.mode == "dynamic":
             position_x, position_y = min(max(position_x, 0.0), 1.0), min(max(position_y, 0.0), 1.0)
-        distance = max(goal_distance, _MIN_GOAL_DISTANCE)
+        distance = max(goal_distance, MIN_GOAL_DISTANCE)
         observation = np.empty(params.observation_size, dtype=np.float32)
         observation[:7] = (
             position_x,

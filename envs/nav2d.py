@@ -102,7 +102,7 @@ TWO_PI = 2.0 * math.pi
 _LAYOUT_DEFAULTS = LayoutParams()
 # Goal distances are divided by at least this, so the bearing is (0, 0), not
 # NaN, when the vehicle centre sits exactly on the goal.
-_MIN_GOAL_DISTANCE = 1e-12
+MIN_GOAL_DISTANCE = 1e-12
 
 
 @dataclass(frozen=True)
@@ -505,7 +505,7 @@ def observe(
 
     observation = np.empty(_batch_shape(x) + (params.observation_size,), dtype=np.float32)
     # Goal bearing b in the body frame: the goal direction rotated by -th.
-    distance = _at_least(goal_distance, _MIN_GOAL_DISTANCE)
+    distance = _at_least(goal_distance, MIN_GOAL_DISTANCE)
     # observation.T is (7 + R, ...): one row per entry, for one world or N alike.
     observation.T[:7] = (
         x / params.world_size,
@@ -605,7 +605,7 @@ def step_vehicle(
 RESET_OPTIONS = ("layout", "pose")
 
 
-def _reset_layout(
+def reset_layout(
     rng: np.random.Generator, options: dict | None, params: SafeNav2DParams
 ) -> tuple[Layout, float, float, float]:
     """The layout and start pose a reset uses: from the options, else drawn from ``rng``.
@@ -673,7 +673,7 @@ def _non_finite_message(values: Sequence[float], who: str) -> str:
     )
 
 
-def _action_pair(action: Any) -> tuple[float, float]:
+def action_pair(action: Any) -> tuple[float, float]:
     """Two floats from a (2,) action; InvalidActionError for a bad shape or a non-finite value."""
     if type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f":
         action_0, action_1 = action.tolist()  # the fast path: Python floats
@@ -771,7 +771,7 @@ class SafeNav2DEnv(SelfTruncatingSpec, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        layout, x, y, heading = _reset_layout(self.np_random, options, self.params)
+        layout, x, y, heading = reset_layout(self.np_random, options, self.params)
         self._layout = layout
         self._world = world_constants(layout, self.params)
         self._vehicle, observation = reset_vehicle(x, y, heading, self._world, self.params)
@@ -780,7 +780,7 @@ class SafeNav2DEnv(SelfTruncatingSpec, gym.Env):
     def step(self, action: Any):
         if self._vehicle is None:
             raise gym.error.ResetNeeded("call reset() before step()")
-        action_0, action_1 = _action_pair(action)
+        action_0, action_1 = action_pair(action)
         self._vehicle, outcome = step_vehicle(
             self._vehicle, self._world, action_0, action_1, self.params
         )
@@ -978,7 +978,7 @@ class SafeNav2DVectorEnv(VectorEnv):
         params, world = self.params, self._world
         layouts, poses = [], []
         for row in rows:
-            layout, x, y, heading = _reset_layout(self.world_random[row], options, params)
+            layout, x, y, heading = reset_layout(self.world_random[row], options, params)
             self.layouts[row] = layout
             layouts.append(layout)
             poses.append((x, y, heading))

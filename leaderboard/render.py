@@ -100,7 +100,7 @@ def task_sections(
             )
         summary_body = []
         for row in group_rows:
-            cells = [_summary_cell(row, metric) for metric in metrics]
+            cells = [summary_cell(row, metric) for metric in metrics]
             counts = (
                 str(len(row.runs)), str(row.episodes_budget), row.budget_label,
                 feasible_cell(row) if row.runs else NO_RUNS,
@@ -272,7 +272,7 @@ def _task_note(task: TaskSpec) -> str:
     )
 
 
-def _summary_cell(row: LeaderboardRow, metric: str) -> str:
+def summary_cell(row: LeaderboardRow, metric: str) -> str:
     if not row.runs:
         return NO_RUNS
     if metric == "conv_eps" and row.planner:

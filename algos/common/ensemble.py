@@ -84,7 +84,7 @@ _FUNCTIONAL: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
 }
 
 
-def _leaves_global_rng(method: Callable[..., T]) -> Callable[..., T]:
+def leaves_global_rng(method: Callable[..., T]) -> Callable[..., T]:
     """Run ``method`` with torch's global CPU generator saved and restored.
 
     The ``from_*`` and ``member_*`` constructors build modules (whose default
@@ -100,7 +100,7 @@ def _leaves_global_rng(method: Callable[..., T]) -> Callable[..., T]:
     return wrapper
 
 
-def _activation_function(activation: Activation) -> Callable[[torch.Tensor], torch.Tensor]:
+def activation_function(activation: Activation) -> Callable[[torch.Tensor], torch.Tensor]:
     if isinstance(activation, str):
         try:
             return _FUNCTIONAL[activation]
@@ -196,7 +196,7 @@ class BatchedLinear(nn.Module):
         return batched_affine(x, self.weight, self.bias)
 
     @classmethod
-    @_leaves_global_rng
+    @leaves_global_rng
     def from_linears(cls, linears: Sequence[nn.Linear]) -> BatchedLinear:
         """Stack unbatched layers: member m gets ``linears[m]``'s weight and bias (copied)."""
         if not linears:
@@ -213,7 +213,7 @@ class BatchedLinear(nn.Module):
             layer.bias.copy_(torch.stack([linear.bias.detach() for linear in linears]).unsqueeze(1))
         return layer
 
-    @_leaves_global_rng
+    @leaves_global_rng
     def member_linear(self, member: int) -> nn.Linear:
         """Member ``member`` as a fresh ``nn.Linear`` (weights copied)."""
         linear = Linear(self.in_features, self.out_features)
@@ -252,9 +252,9 @@ class BatchedMLP(nn.Module):
         self.layers = nn.ModuleList(
             BatchedLinear(members, fan_in, fan_out) for fan_in, fan_out in itertools.pairwise(sizes)
         )
-        self._hidden_function = _activation_function(activation)
+        self._hidden_function = activation_function(activation)
         self._output_function = (
-            None if output_activation is None else _activation_function(output_activation)
+            None if output_activation is None else activation_function(output_activation)
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -269,7 +269,7 @@ class BatchedMLP(nn.Module):
         return x
 
     @classmethod
-    @_leaves_global_rng
+    @leaves_global_rng
     def from_sequentials(
         cls,
         networks: Sequence[nn.Sequential],
@@ -302,7 +302,7 @@ class BatchedMLP(nn.Module):
                 )  # (M, 1, out)
         return ensemble
 
-    @_leaves_global_rng
+    @leaves_global_rng
     def member_sequential(self, member: int) -> nn.Sequential:
         """Member ``member`` as the unbatched ``networks.mlp`` (weights copied)."""
         network = mlp(
@@ -409,7 +409,7 @@ class BatchedSquashedGaussianActor(nn.Module):
         return torch.tanh(mean)
 
     @classmethod
-    @_leaves_global_rng
+    @leaves_global_rng
     def from_actors(cls, actors: Sequence[SquashedGaussianActor]) -> BatchedSquashedGaussianActor:
         """Stack unbatched actors of one layout (weights copied, member k = ``actors[k]``)."""
         if not actors:
@@ -425,7 +425,7 @@ class BatchedSquashedGaussianActor(nn.Module):
             if isinstance(first.trunk, nn.Identity)
             else tuple(m.out_features for m in first.trunk if isinstance(m, nn.Linear))
         )
-        activation = _activation_name(first.trunk) if hidden else "relu"
+        activation = activation_name(first.trunk) if hidden else "relu"
         obs_dim = first.trunk[0].in_features if hidden else first.mean_head.in_features
         ensemble = cls(
             len(actors),
@@ -448,7 +448,7 @@ class BatchedSquashedGaussianActor(nn.Module):
             ensemble.head.bias.copy_(torch.cat([means.bias, log_stds.bias], dim=-1))
         return ensemble
 
-    @_leaves_global_rng
+    @leaves_global_rng
     def member_actor(self, member: int) -> SquashedGaussianActor:
         """Member ``member`` as an unbatched actor (weights copied)."""
         actor = SquashedGaussianActor(
@@ -471,7 +471,7 @@ class BatchedSquashedGaussianActor(nn.Module):
         return actor
 
 
-def _activation_name(network: nn.Sequential) -> str:
+def activation_name(network: nn.Sequential) -> str:
     """The name in ACTIVATIONS of the first activation module of ``network``."""
     for module in network:
         for name, module_type in ACTIVATIONS.items():
@@ -534,7 +534,7 @@ class BatchedQEnsemble(nn.Module):
         return values.view(members, self.heads, batch)
 
     @classmethod
-    @_leaves_global_rng
+    @leaves_global_rng
     def from_sequentials(
         cls,
         networks: Sequence[Sequence[nn.Sequential]],
@@ -562,7 +562,7 @@ class BatchedQEnsemble(nn.Module):
         return ensemble
 
     @classmethod
-    @_leaves_global_rng
+    @leaves_global_rng
     def from_twin_qs(
         cls,
         twins: Sequence[Sequence[TwinQ]],
@@ -583,12 +583,12 @@ class BatchedQEnsemble(nn.Module):
             activation=activation,
         )
 
-    @_leaves_global_rng
+    @leaves_global_rng
     def member_head(self, member: int, head: int) -> nn.Sequential:
         """Head ``head`` of member ``member`` as an unbatched ``networks.mlp`` (weights copied)."""
         return self.network.member_sequential(member * self.heads + head)
 
-    @_leaves_global_rng
+    @leaves_global_rng
     def member_twin_q(self, member: int, first_head: int = 0) -> TwinQ:
         """Heads ``first_head``, ``first_head + 1`` of ``member`` as an unbatched ``TwinQ``."""
         twin = TwinQ(self.obs_dim, self.act_dim, self.hidden, self.activation)

@@ -5,7 +5,7 @@ import math
 
 from leaderboard.aggregate import collect, row_statistics
 from leaderboard.findings import claim_comparisons
-from leaderboard.render import _summary_cell
+from leaderboard.render import summary_cell
 from suite.runner import Job, resolve, task_to_dict
 from suite.store import ResultsStore
 from tasks.protocols import Claim
@@ -28,5 +28,5 @@ def test_a_planner_row_is_never_compared_and_never_converges(tmp_path):
     assert not math.isnan(statistics[by_name["sac"].key]["cost"].p_value)
     claim = Claim("cost", "lower", "spends less")
     assert [comparison.other for comparison in claim_comparisons(claim, rows)] == ["sac"]
-    assert _summary_cell(by_name["dwa"], "conv_eps") == "n/a"
-    assert _summary_cell(by_name["sac"], "conv_eps") != "n/a"  # a learner's is shown
+    assert summary_cell(by_name["dwa"], "conv_eps") == "n/a"
+    assert summary_cell(by_name["sac"], "conv_eps") != "n/a"  # a learner's is shown
