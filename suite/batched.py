@@ -161,8 +161,9 @@ def check_seed_batch(jobs: Sequence[Job]) -> list[ResolvedJob]:
             f"{', '.join(seed_batched_algorithms())}"
         )
     for job in jobs[1:]:
-        for name in ("task", "algorithm", "variant", "episodes", "overrides"):
-            if getattr(job, name) != getattr(first, name):
+        for job_field in dataclasses.fields(job):  # every field but the seed, whatever Job gains
+            name = job_field.name
+            if name != "seed" and getattr(job, name) != getattr(first, name):
                 raise SuiteError(
                     f"a seed batch's jobs may differ only in their seed, but {job.label} has "
                     f"{name} {getattr(job, name)!r} and {first.label} {getattr(first, name)!r}"

@@ -21,6 +21,7 @@ about 2x one).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 
@@ -32,6 +33,14 @@ from suite.runner import Job, ResolvedJob
 # (task id, algorithm id) -> wall seconds per training episode of its finished
 # runs, or None where nothing is known
 CostLookup = Callable[[str, str], float | None]
+
+
+def batch_key(job: Job) -> tuple:
+    """What the jobs of one seed batch share: every field of the job but its seed (the
+    task, algorithm, variant, episode budget, overrides and cost limit alike)."""
+    return tuple(
+        getattr(job, field.name) for field in dataclasses.fields(job) if field.name != "seed"
+    )
 
 
 def plan_units(
@@ -57,7 +66,7 @@ def plan_units(
             batchable = False
             refused_tasks.add(job.task)
         if batchable:
-            key = (job.task, job.algorithm, job.variant, job.episodes, job.overrides)
+            key = batch_key(job)
             groups.setdefault(key, []).append(item)
         else:
             singles.append(item)

@@ -212,6 +212,7 @@ def test_on_episode_reports_every_members_episodes_in_order():
         (Job("nav2d-batched-test", "sac", 1, overrides=TINY_SAC), "task"),
         (Job("random-length-test", "sac", 1), "overrides"),
         (Job("random-length-test", "sac", 0, overrides=TINY_SAC), "distinct seeds"),
+        (Job("random-length-test", "sac", 1, overrides=TINY_SAC, cost_limit=8.0), "cost_limit"),
     ],
 )
 def test_jobs_that_differ_in_more_than_the_seed_are_refused(other, message):

@@ -75,6 +75,19 @@ def test_seeds_of_one_job_form_one_batch_and_other_algorithms_run_alone():
     assert notes == []
 
 
+def test_jobs_at_two_budgets_never_share_a_batch():
+    """A seed batch trains every member under its first job's task: jobs held to another
+    --cost-limit are another batch (the bug that mixed d = 16 and d = 8 runs)."""
+    jobs = [dataclasses.replace(job, cost_limit=16.0) for job in _jobs(range(3))] + [
+        dataclasses.replace(job, cost_limit=8.0) for job in _jobs(range(3))
+    ]
+    units, _ = _plan(jobs)
+    assert sorted((unit.jobs[0].cost_limit, _seeds(unit)) for unit in units) == [
+        (8.0, [0, 1, 2]), (16.0, [0, 1, 2])
+    ]
+    assert all(len({job.cost_limit for job in unit.jobs}) == 1 for unit in units)
+
+
 def test_batches_are_at_most_max_members_and_even():
     units, _ = _plan(_jobs(range(7)), max_members=4)
     assert [_seeds(unit) for unit in units] == [[0, 1, 2, 3], [4, 5, 6]]
