@@ -134,7 +134,9 @@ class MultiplierSettings:
     300 episodes): lr 0.01 drove SAC-Lag's lam to 8-15 within 50 episodes and
     its policy to standing still (SR 0); PPO-Lag stepping 0.01 once per
     2048-step rollout (about 0.0007 per episode) was still 40 % over budget
-    after 300 episodes. The study's settings, lr 0.01 on the per-step cost and
+    after 300 episodes. 0.002 lies between; at it SAC-Lag's lam still reached
+    6-9 and its SR 0 within those 300 episodes (the PID form: SR 0.14), which
+    is the method's answer to that budget, reported as such on the board. The study's settings, lr 0.01 on the per-step cost and
     the clip 1.5, are the ``study-multiplier`` variant of each method; ``pid``
     is Stooke et al.'s PID form with OmniSafe's gains, smoothing and delay,
     its integral gain the gradient form's lr.
