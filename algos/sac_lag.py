@@ -510,8 +510,8 @@ class SACLagrangian(LockstepMembers):
             state = self.member_states[k]
             state.gradient_updates += 1
             per_member = {key: row[k] for key, row in zip(keys, values)}
-            report = multiplier_report(state.multiplier)
-            report["lam"] = float(lam_values[k])  # the one this step used
+            report = multiplier_report(state.multiplier)  # the lam this step used: it steps
+            # only on finished episodes, never within a gradient step
             for key in DIAGNOSTICS[1:]:
                 if key in per_member:
                     report[key] = per_member[key]

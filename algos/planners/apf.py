@@ -42,8 +42,8 @@ from algos.planners.common import (
     check_positive,
     decode,
     world_params,
-    wrap_angle,
 )
+from envs.nav2d import wrap_heading
 from suite.types import TaskSpec
 
 
@@ -102,7 +102,7 @@ def potential_force(
         # Round an obstacle on its left (t = u turned +90 degrees) unless it lies clearly
         # left of the goal line: a ray that sees it beyond the dead band on the left
         # turns the other way.
-        off_goal_line = wrap_angle(angles - goal_bearing)
+        off_goal_line = wrap_heading(angles - goal_bearing)
         side = np.where(off_goal_line > config.tangential_dead_band, -1.0, 1.0)
         tx, ty = -uy * side, ux * side
         force_x += float(np.sum(strength * (config.tangential_gain * tx - ux)))
@@ -127,7 +127,7 @@ class PotentialField(Planner):
         self.config = config
         self.params = world_params(task)
         rays = self.params.lidar_rays
-        self._body_angles = wrap_angle(2.0 * math.pi * np.arange(rays) / rays)  # (R,)
+        self._body_angles = wrap_heading(2.0 * math.pi * np.arange(rays) / rays)  # (R,)
         self._ahead = np.abs(self._body_angles) <= config.ahead_angle  # (R,)
 
     def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:

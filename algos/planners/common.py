@@ -108,11 +108,6 @@ def implied_obstacles(seen: Observation, radius: float) -> np.ndarray:
     return np.stack((seen.x + reach * np.cos(angles), seen.y + reach * np.sin(angles)), axis=-1)
 
 
-def wrap_angle(angle: float | np.ndarray) -> float | np.ndarray:
-    """Any angle to [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def unicycle_arcs(
     x: float, y: float, heading: float, speeds: np.ndarray, turn_rates: np.ndarray,
     steps: int, dt: float,

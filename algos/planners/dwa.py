@@ -49,8 +49,8 @@ from algos.planners.common import (
     decode,
     implied_obstacles,
     world_params,
-    wrap_angle,
 )
+from envs.nav2d import wrap_heading
 from suite.types import TaskSpec
 
 
@@ -123,7 +123,7 @@ def window_scores(
     blocked = (clearances <= config.collision_margin) | ~inside  # (S, D)
     free = np.where(blocked.any(axis=1), distances[np.argmax(blocked, axis=1)], np.inf)
     least = clearances.min(axis=1)
-    heading = 1.0 - np.abs(wrap_angle(goal_bearing - turn_rates * config.heading_time)) / math.pi
+    heading = 1.0 - np.abs(wrap_heading(goal_bearing - turn_rates * config.heading_time)) / math.pi
     score = (config.heading_weight * heading
              + config.clearance_weight * np.minimum(least, config.clearance_cap)
              / config.clearance_cap
@@ -177,5 +177,5 @@ class DynamicWindow(Planner):
         # Nothing safe moves: turn on the spot, away from the nearest obstacle ray (to the
         # left when it is dead ahead), until an arc opens.
         nearest = int(np.argmin(np.where(seen.obstacle_hits, seen.ranges, np.inf)))
-        side = wrap_angle(seen.ray_angles[nearest] - seen.heading)
+        side = wrap_heading(seen.ray_angles[nearest] - seen.heading)
         return action_for(0.0, -params.w_max if side > 0.0 else params.w_max, params)
