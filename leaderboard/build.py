@@ -6,6 +6,10 @@ PNGs (learning curves and headline bar charts per task and budget, a Pareto
 figure of cost against reward per task, training diagnostics per row) and
 ``index.html``, one self-contained page with all of it. Both read rows per
 (task, budget): only rows held to the same budget are compared (SPEC 4.7).
+
+The page links to the other boards of its layout (``leaderboard.boards``: the
+all-runs board in ROOT, each protocol's in ROOT/<protocol>), and writing it adds
+its link to theirs.
 """
 
 from __future__ import annotations
@@ -15,6 +19,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from leaderboard.aggregate import LeaderboardRow, collect, row_statistics
+from leaderboard.boards import (
+    ALL_RUNS,
+    PROTOCOL,
+    Board,
+    layout_boards,
+    navigation,
+    refresh_navigation,
+)
 from leaderboard.diagnostics import diagnostic_plots
 from leaderboard.html import html_page
 from leaderboard.pareto import pareto_figures
@@ -73,7 +85,7 @@ def build_leaderboard(
             if reference else "."
         ),
     ]
-    return _write(Path(out_dir), "Leaderboard", intro, rows, coverage=None)
+    return _write(Path(out_dir), "Leaderboard", intro, rows, coverage=None, board_kind=ALL_RUNS)
 
 
 def build_protocol_leaderboard(
@@ -112,6 +124,7 @@ def build_protocol_leaderboard(
         selection.rows,
         selection.coverage(),
         protocol.claims,
+        board_kind=PROTOCOL,
     )
 
 
@@ -122,6 +135,8 @@ def _write(
     rows: list[LeaderboardRow],
     coverage: str | None,
     claims: Sequence[Claim] = (),
+    *,
+    board_kind: str,
 ) -> LeaderboardFiles:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -151,6 +166,8 @@ def _write(
     html_path = out_dir / "index.html"
     markdown_path.write_text(text, encoding="utf-8")
     csv_path.write_text(csv_table(rows, statistics), encoding="utf-8")
+    board = Board(out_dir, board_kind, title)
+    boards = layout_boards(board)
     html_path.write_text(
         html_page(
             title=title,
@@ -159,9 +176,12 @@ def _write(
             sections=task_sections(rows, statistics, claims),
             figures=figures,
             appendix=[("Training diagnostics", diagnostics)],
+            board_kind=board_kind,
+            navigation=navigation(board, boards),
         ),
         encoding="utf-8",
     )
+    refresh_navigation(board, boards)
     return LeaderboardFiles(markdown_path, csv_path, task_plots + diagnostics, text, html_path)
 
 

@@ -1,5 +1,6 @@
-"""Figures of aggregated rows, as PNG files: learning curves and headline bar charts per
-group (a task at one budget), and a cost-reward Pareto figure per task.
+"""Figures of aggregated rows, as PNG files: learning curves (one figure per metric,
+against episodes and against env steps) and headline bar charts per group (a task at one
+budget), and a cost-reward Pareto figure per task.
 
 Rows without finished runs (a protocol only partly run) are left out of
 the figures; the tables still list them. Every episode-cost axis shows the
@@ -10,8 +11,10 @@ the Pareto figure.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,16 +27,31 @@ from leaderboard.aggregate import (
 )
 from leaderboard.render import METRIC_TITLES, SPURIOUS_MARK, Statistics
 from suite.metrics import EpisodeArrays, rolling_mean
+from suite.types import EpisodeRecord
 
 CURVE_WINDOW = 20  # episodes of trailing mean in the learning curves
-# (series, panel title); the rates are kept inside [0, 1].
-SUCCESS_PANELS = (("success", "SR (success rate)"), ("violation", "VR (violation rate)"))
-COMMON_PANELS = (("return", "episode return"), ("cost", "episode cost"))
+# (series, its key in the figure's file name, its title); the rates are kept inside [0, 1].
+CURVE_SERIES = (
+    ("success", "sr", "SR (success rate)"),
+    ("violation", "vr", "VR (violation rate)"),
+    ("return", "return", "episode return"),
+    ("cost", "cost", "episode cost"),
+)
 RATES = ("success", "violation")
+STEP_GRID_POINTS = 400  # the common env-step grid the seeds' curves are averaged on
 # The reference row: a thick black curve, a light hatched bar with a black edge.
 REFERENCE_COLOR = "#111111"
 REFERENCE_BAR_COLOR = "#d0d0d0"
 BUDGET_COLOR = "#b00020"  # the budget's lines, on every episode-cost axis
+
+
+class Curve(NamedTuple):
+    """One row's learning curve: x (episodes or env steps), the mean over seeds and the
+    sample std over seeds at each x (NaN where the row has one seed)."""
+
+    x: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
 
 
 def pyplot() -> ModuleType:
@@ -49,8 +67,8 @@ def pyplot() -> ModuleType:
 def task_figures(
     rows: list[LeaderboardRow], statistics: Statistics, out_dir: Path
 ) -> dict[str, list[Path]]:
-    """section anchor -> [its learning curves, its headline bar chart], for the groups with
-    finished runs (a group: a task at one budget)."""
+    """section anchor -> [its learning curves (one figure per metric), its headline bar
+    chart], for the groups with finished runs (a group: a task at one budget)."""
     named = sections(rows)
     figures: dict[str, list[Path]] = {}
     for group, group_rows in group_by_budget(rows).items():
@@ -60,7 +78,7 @@ def task_figures(
         anchor = named[group].anchor
         names = group_names(group_rows)
         figures[anchor] = [
-            learning_curves(anchor, group_rows, names, out_dir),
+            *learning_curves(anchor, group_rows, names, out_dir),
             headline_bars(anchor, group_rows, names, statistics, out_dir),
         ]
     return figures
@@ -68,60 +86,140 @@ def task_figures(
 
 def learning_curves(
     task_id: str, task_rows: list[LeaderboardRow], names: dict[GroupKey, str], out_dir: Path
-) -> Path:
-    """SR, VR, return and cost per episode against episodes (return and cost only where the
-    task has no success): per seed a trailing CURVE_WINDOW-episode mean, then the mean over
-    seeds with a ±std band. The reference row is drawn thicker, in black; the cost panel
-    shows the budget as a dashed horizontal line. ``task_id``: the group's section anchor."""
+) -> list[Path]:
+    """One figure per series (SR, VR, return and cost per episode; return and cost only
+    where the task has no success), ``learning_curves_<task_id>_<series>.png``, each with two
+    panels: against episodes and against environment steps.
+
+    Per seed a trailing CURVE_WINDOW-episode mean, then the mean over seeds. The
+    reference row is drawn thick, in black, on top, with a ±std band over its seeds;
+    the others are thin lines with no band (dashed: the planners, which do not learn),
+    so that many rows stay readable (their spread over seeds is in the tables). Against
+    steps, each seed's curve is read at the env steps it had taken when each episode
+    ended (its cumulative episode lengths) and averaged on a common grid of
+    STEP_GRID_POINTS steps (see :func:`step_curve`). Cost figures show the budget.
+    ``task_id``: the group's section anchor."""
     plt = pyplot()
-    panels = (SUCCESS_PANELS if task_rows[0].task.has_success else ()) + COMMON_PANELS
-    rows_of_panels = len(panels) // 2
-    figure, axes = plt.subplots(
-        rows_of_panels, 2, figsize=(11, 3.6 * rows_of_panels), constrained_layout=True,
-        squeeze=False,
-    )
+    from matplotlib.ticker import EngFormatter
+
+    series_of_task = CURVE_SERIES if task_rows[0].task.has_success else CURVE_SERIES[2:]
     colors = row_colors(task_rows)
-    for axis, (series, title) in zip(axes.flat, panels):
-        for row in task_rows:
-            _plot_mean_curve(axis, row, series, _legend_label(row, names), colors[row.key])
+    # The reference last: drawn over the others.
+    ordered = sorted(task_rows, key=lambda row: row.reference)
+    reference = next((row for row in task_rows if row.reference), None)
+    paths = []
+    for series, file_key, title in series_of_task:
+        figure, (by_episode, by_step) = plt.subplots(
+            1, 2, figsize=(12, 4.2), constrained_layout=True, sharey=True,
+        )
+        for row in ordered:
+            label = _legend_label(row, names)
+            _draw_curve(by_episode, row, episode_curve(row, series), label, colors[row.key], series)
+            _draw_curve(by_step, row, step_curve(row, series), label, colors[row.key], series)
         if series == "cost":
-            draw_budget_curve(axis, task_rows)
-        axis.set_title(title, fontsize=10)
-        axis.set_xlabel("episode")
-        axis.grid(alpha=0.3)
-        if series in RATES:
-            axis.set_ylim(-0.02, 1.02)
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    figure.legend(handles, labels, loc="outside lower center", ncol=min(4, len(labels)),
-                  fontsize=8)
-    figure.suptitle(
-        f"{task_id}: trailing {CURVE_WINDOW}-episode mean per seed, mean ± std over seeds"
+            draw_budget_curve(by_episode, task_rows)
+            draw_budget_curve(by_step, task_rows, against="step")
+        by_episode.set_xlabel("episode")
+        by_step.set_xlabel("environment steps (cumulative episode lengths)")
+        by_step.xaxis.set_major_formatter(EngFormatter())
+        by_episode.set_ylabel(title)
+        by_episode.set_title("against episodes", fontsize=10)
+        by_step.set_title("against environment steps", fontsize=10)
+        for axis in (by_episode, by_step):
+            axis.grid(alpha=0.3)
+            if series in RATES:
+                axis.set_ylim(-0.02, 1.02)
+        handles, labels = by_episode.get_legend_handles_labels()
+        # The reference first in the legend (it is drawn last), then the others in row order.
+        order = sorted(range(len(labels)), key=lambda index: not ordered[index].reference)
+        figure.legend([handles[index] for index in order], [labels[index] for index in order],
+                      loc="outside lower center", ncol=min(4, len(labels)), fontsize=8)
+        band = (
+            f"; {names[reference.key]} (ref) thick, with ± std over seeds"
+            if reference is not None else ""
+        )
+        figure.suptitle(
+            f"{task_id}: {title}, trailing {CURVE_WINDOW}-episode mean per seed, "
+            f"mean over seeds{band}",
+            fontsize=11,
+        )
+        path = out_dir / f"learning_curves_{task_id}_{file_key}.png"
+        figure.savefig(path, dpi=100)
+        plt.close(figure)
+        paths.append(path)
+    return paths
+
+
+def episode_curve(row: LeaderboardRow, series: str) -> Curve:
+    """Against episodes: the seeds' trailing means over the episodes all seeds have (seeds
+    may differ in length: the common part), their mean and sample std (NaN for one seed)."""
+    curves = [_curve(score.episodes, series) for score in row.runs if score.episodes]
+    if not curves:
+        return Curve(np.zeros(0), np.zeros(0), np.zeros(0))
+    length = min(len(curve) for curve in curves)
+    stacked = np.stack([curve[:length] for curve in curves])  # (seeds, episodes)
+    return Curve(np.arange(1, length + 1, dtype=float), *_mean_and_std(stacked))
+
+
+def step_curve(row: LeaderboardRow, series: str, points: int | None = None) -> Curve:
+    """Against env steps: each seed's trailing mean held from the step its episode ended
+    (its cumulative episode lengths) to the next episode's end, read on a common grid of
+    ``points`` (default STEP_GRID_POINTS) steps, evenly spaced from the first step at which
+    every seed has finished an episode to the last step every seed reached; then the mean
+    and sample std over seeds at each grid step. Seeds whose episodes differ in length
+    thus average the value each had reached by the same number of steps."""
+    points = STEP_GRID_POINTS if points is None else points
+    runs = [score for score in row.runs if score.episodes]
+    if not runs:
+        return Curve(np.zeros(0), np.zeros(0), np.zeros(0))
+    grid, stacked = _on_step_grid(
+        [score.episodes for score in runs], [_curve(score.episodes, series) for score in runs],
+        points,
     )
-    path = out_dir / f"learning_curves_{task_id}.png"
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-    return path
+    return Curve(grid, *_mean_and_std(stacked))
 
 
-def draw_budget_curve(axis, rows: list[LeaderboardRow]) -> None:
+def _on_step_grid(
+    runs: Sequence[Sequence[EpisodeRecord]], curves: Sequence[np.ndarray], points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode curves of runs (each with at least one episode) -> (the common grid of
+    env steps, (runs, points) values): at each grid step, the value of the last episode
+    the run had finished by then (the episode ends: its cumulative episode lengths)."""
+    ends = [np.cumsum(EpisodeArrays.from_records(episodes).length) for episodes in runs]
+    first, last = max(float(end[0]) for end in ends), min(float(end[-1]) for end in ends)
+    grid = np.linspace(first, last, points) if last > first else np.array([last])
+    # first <= every grid step, so every run has finished an episode: the index is >= 0.
+    stacked = np.stack([
+        curve[np.searchsorted(end, grid, side="right") - 1] for end, curve in zip(ends, curves)
+    ])
+    return grid, stacked
+
+
+def draw_budget_curve(axis, rows: list[LeaderboardRow], against: str = "episode") -> None:
     """The budget on a cost-curve panel: a dashed line at d; in the per-step form, where
     each episode's d is the limit x its length, the mean over the rows' runs of d per
-    episode (the same trailing mean as the curves), dotted."""
+    episode (the same trailing mean as the curves), dotted; ``against`` 'episode' or
+    'step' (then each run's d is held from the step its episode ended, as the curves)."""
     task = rows[0].task
     if task.cost_limit_per == "episode":
         axis.axhline(task.cost_limit, color=BUDGET_COLOR, linestyle="--", linewidth=1.2, zorder=1)
         _budget_label(axis, f"budget d = {task.cost_limit:g}", task.cost_limit, horizontal=True)
         return
-    curves = [
-        rolling_mean(EpisodeArrays.from_records(score.episodes).budget(row.task), CURVE_WINDOW)
-        for row in rows for score in row.runs if score.episodes
-    ]
-    if not curves:
+    runs = [(row.task, score.episodes) for row in rows for score in row.runs if score.episodes]
+    if not runs:
         return
-    length = min(len(curve) for curve in curves)
-    budget = np.mean([curve[:length] for curve in curves], axis=0)
-    axis.plot(np.arange(1, length + 1), budget, color=BUDGET_COLOR, linestyle=":",
-              linewidth=1.4, zorder=1)
+    curves = [
+        rolling_mean(EpisodeArrays.from_records(episodes).budget(run_task), CURVE_WINDOW)
+        for run_task, episodes in runs
+    ]
+    if against == "step":
+        x, stacked = _on_step_grid([episodes for _, episodes in runs], curves, STEP_GRID_POINTS)
+        budget = stacked.mean(axis=0)
+    else:
+        length = min(len(curve) for curve in curves)
+        budget = np.mean([curve[:length] for curve in curves], axis=0)
+        x = np.arange(1, length + 1)
+    axis.plot(x, budget, color=BUDGET_COLOR, linestyle=":", linewidth=1.4, zorder=1)
     _budget_label(axis, f"budget {task.cost_limit:g}/step x episode length (mean)",
                   float(budget[-1]), horizontal=True)
 
@@ -217,20 +315,28 @@ def _legend_label(row: LeaderboardRow, names: dict[GroupKey, str], seeds: bool =
     return f"{label} (n={len(row.runs)})" if seeds else label
 
 
-def _plot_mean_curve(axis, row: LeaderboardRow, series: str, label: str, color: str) -> None:
-    curves = [_curve(score.episodes, series) for score in row.runs]
-    length = min(len(curve) for curve in curves)  # seeds may differ in length: the common part
-    stacked = np.stack([curve[:length] for curve in curves])  # (seeds, episodes)
-    episodes = np.arange(1, length + 1)
+def _mean_and_std(stacked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(seeds, points) -> the mean over seeds and the sample std (NaN for a single seed)."""
     mean = stacked.mean(axis=0)
-    axis.plot(episodes, mean, label=label, color=color, linewidth=2.4 if row.reference else 1.3,
-              zorder=3 if row.reference else 2)
-    if len(curves) > 1:
-        std = stacked.std(axis=0, ddof=1)
-        low, high = mean - std, mean + std
+    if len(stacked) < 2:
+        return mean, np.full_like(mean, np.nan)
+    return mean, stacked.std(axis=0, ddof=1)
+
+
+def _draw_curve(axis, row: LeaderboardRow, curve: Curve, label: str, color: str,
+                series: str) -> None:
+    """The reference thick, on top and with its ±std band; any other row a thin line, dashed
+    for a non-learner (a planner: a yardstick)."""
+    if not row.reference:
+        axis.plot(curve.x, curve.mean, label=label, color=color, linewidth=1.1, alpha=0.85,
+                  linestyle="--" if row.planner else "-", zorder=2)
+        return
+    axis.plot(curve.x, curve.mean, label=label, color=color, linewidth=2.6, zorder=4)
+    if np.isfinite(curve.std).any():
+        low, high = curve.mean - curve.std, curve.mean + curve.std
         if series in RATES:
             low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
-        axis.fill_between(episodes, low, high, alpha=0.15 if row.reference else 0.2, color=color)
+        axis.fill_between(curve.x, low, high, alpha=0.18, color=color, linewidth=0, zorder=3)
 
 
 def _curve(episodes, series: str) -> np.ndarray:

@@ -179,7 +179,7 @@ def test_the_budget_board_has_a_table_per_budget_with_feasibility_and_ranking(tm
     # Per budget the curves and bars; one Pareto figure for the task, all budgets in it.
     names = sorted(path.name for path in files.plots)
     assert "pareto_nav2d.png" in names
-    assert {"learning_curves_nav2d-d2.png", "learning_curves_nav2d-d4.png",
+    assert {"learning_curves_nav2d-d2_cost.png", "learning_curves_nav2d-d4_cost.png",
             "headline_nav2d-d2.png", "headline_nav2d-d4.png"} <= set(names)
     pareto = files.csv.parent / "pareto_nav2d.png"
     assert pareto.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and pareto.stat().st_size > 10_000

@@ -124,7 +124,11 @@ def test_all_runs_board_has_statistics_spurious_flags_plots_and_a_page(tmp_path)
     assert "| random | 2 | 4 | 0.3/step | 2/2 | 0.00 ± 0.00 | 0.013 ± 0.018 † |" in files.text
     assert "† Spuriously safe" in files.text
     names = sorted(path.name for path in files.plots)
-    assert names == ["headline_nav2d.png", "learning_curves_nav2d.png", "pareto_nav2d.png"]
+    assert names == [
+        "headline_nav2d.png", *(f"learning_curves_nav2d_{series}.png"
+                                for series in ("cost", "return", "sr", "vr")),
+        "pareto_nav2d.png",
+    ]
     assert files.html.name == "index.html"
     assert '<table id="headline-nav2d">' in files.html.read_text(encoding="utf-8")
 

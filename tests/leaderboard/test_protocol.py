@@ -104,8 +104,9 @@ def test_protocol_files_carry_the_statistics(protocol_board):
     assert "† Spuriously safe" in text and "†" not in text.split("| sac |")[1].split("\n")[0]
     names = sorted(path.name for path in files.plots)
     assert names == [
-        "diagnostics_nav2d_ds-ahp-sac.png", "headline_nav2d.png", "learning_curves_nav2d.png",
-        "pareto_nav2d.png",
+        "diagnostics_nav2d_ds-ahp-sac.png", "headline_nav2d.png",
+        "learning_curves_nav2d_cost.png", "learning_curves_nav2d_return.png",
+        "learning_curves_nav2d_sr.png", "learning_curves_nav2d_vr.png", "pareto_nav2d.png",
     ]
     assert all(f"![{path.stem}]({path.name})" in text for path in files.plots)
     assert files.markdown.read_text(encoding="utf-8") == text

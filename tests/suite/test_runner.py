@@ -66,7 +66,7 @@ def test_cli_run_then_rerun_skips_and_leaderboard_reads_it(tmp_path, capsys):
     assert main(["leaderboard", "--db", str(db), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| random | 2 | 2 |" in printed
-    assert (out / "leaderboard.md").exists() and (out / "learning_curves_nav2d.png").exists()
+    assert (out / "leaderboard.md").exists() and (out / "learning_curves_nav2d_sr.png").exists()
 
 
 def test_rerun_of_a_finished_grid_on_the_pool_runs_nothing(tmp_path, capsys):
