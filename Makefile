@@ -41,7 +41,8 @@ test-other-kernels: $(STAMP)
 	SUITE_NUMERICS=native ATEN_CPU_CAPABILITY=default $(BIN)/python -m pytest -q $(FLOAT_PATH_TESTS)
 
 # Env, update and training throughput in one run, as ratios to a baseline measured in it
-# (a few minutes); writes leaderboard/bench/bench.csv and bench.md.
+# (a few minutes); writes leaderboard/bench/bench.csv and bench.md. The code is suite/bench/,
+# with the one-question scripts (python -m suite.bench.NAME): docs/benchmarks.md.
 bench: $(STAMP)
 	$(BIN)/suite bench
 

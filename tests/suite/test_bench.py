@@ -6,6 +6,7 @@ compared as ratios, by people).
 """
 
 import contextlib
+import importlib
 import importlib.util
 import io
 import math
@@ -15,6 +16,9 @@ import pytest
 
 from envs import safety_gym
 from suite import bench
+from suite.bench.core import repeated_rates
+from suite.bench.envs import missing_engine
+from suite.bench.learners import CONFIGURED, train_ids
 from suite.cli import main
 from suite.registry import ALGORITHMS, TASKS
 from tests.tiny import TINY
@@ -125,11 +129,11 @@ def test_repeated_rates_warms_up_then_times_equal_repeats():
         calls.append(units)
         return units, units * 1e-3
 
-    rates = bench.repeated_rates(work, repeats=3, min_seconds=0.008, units=1)
+    rates = repeated_rates(work, repeats=3, min_seconds=0.008, units=1)
     assert calls == [1, 2, 4, 8, 8, 8, 8]  # warm-up doubles to 8 ms, then 3 repeats of 8
     assert rates == pytest.approx((1000.0,) * 3)
     calls.clear()
-    bench.repeated_rates(work, repeats=2, min_seconds=0.0, units=5)
+    repeated_rates(work, repeats=2, min_seconds=0.0, units=5)
     assert calls == [5, 5]  # no warm-up
 
 
@@ -146,9 +150,10 @@ def test_bad_options_are_one_line_errors(argv, message, capsys, tmp_path):
 def test_the_baseline_is_measured_in_a_fresh_process_without_the_envs_section():
     """The baseline's env id is registered whatever sections run (a bare `--only
     floor` once failed: only the envs section imported the suite's envs). A fresh
-    interpreter that imports only suite.bench measures it."""
-    code = ("import sys; from suite import bench; "
-            "rates = bench.measure_baseline(bench.QUICK_BUDGET); "
+    interpreter that imports only the bench's envs section measures it."""
+    code = ("import sys; from suite.bench.core import QUICK_BUDGET; "
+            "from suite.bench.envs import measure_baseline; "
+            "rates = measure_baseline(QUICK_BUDGET); "
             "sys.exit(0 if rates and min(rates) > 0 else 1)")
     import subprocess
     import sys
@@ -159,9 +164,9 @@ def test_the_baseline_is_measured_in_a_fresh_process_without_the_envs_section():
 
 
 def configured_variants() -> set[tuple[str, str]]:
-    """The (algorithm, variant) of bench.CONFIGURED whose engine is installed here."""
-    return {(config.algorithm, config.variant) for config in bench.CONFIGURED
-            if bench.missing_engine(TASKS.get(config.task).env_id) is None}
+    """The (algorithm, variant) of CONFIGURED whose engine is installed here."""
+    return {(config.algorithm, config.variant) for config in CONFIGURED
+            if missing_engine(TASKS.get(config.task).env_id) is None}
 
 
 def test_only_plans_the_sections_named():
@@ -169,8 +174,8 @@ def test_only_plans_the_sections_named():
     assert {measurement.section for measurement in measurements} == {"train"}
     # Each learner on nav2d, and each configured row where its engine is installed
     # (else skipped, with the reason).
-    assert len(measurements) == len(bench.train_ids()) + len(configured_variants())
-    assert len(skipped) == len(bench.CONFIGURED) - len(configured_variants())
+    assert len(measurements) == len(train_ids()) + len(configured_variants())
+    assert len(skipped) == len(CONFIGURED) - len(configured_variants())
 
 
 @pytest.mark.skipif(not safety_gym.is_available(), reason="Safety-Gymnasium is not installed")
@@ -219,7 +224,7 @@ def test_flop_count_of_known_products_is_exact():
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from suite.bench_floor import matmul_counter
+    from suite.bench.floor import matmul_counter
 
     layer = torch.nn.Linear(23, 64)
     x = torch.randn(256, 23, requires_grad=True)
@@ -240,7 +245,7 @@ def test_flop_count_of_known_products_is_exact():
 
 
 def test_the_pinning_cost_compares_a_pinned_and_a_native_process():
-    from suite.bench_numerics import measure_pinning_cost, updates_per_second
+    from suite.bench.numerics import measure_pinning_cost, updates_per_second
 
     rate, capability = updates_per_second("sac", bench.QUICK_BUDGET, pinned=True)
     assert rate > 0 and capability == "AVX2"
@@ -248,3 +253,51 @@ def test_the_pinning_cost_compares_a_pinned_and_a_native_process():
     assert (row.kind, row.metric, row.relative) == ("numerics", "update_speed_ratio", False)
     assert len(row.rates) == 1 and math.isfinite(row.median) and row.median > 0
     assert "pinned (AVX2 kernels)" in row.note
+
+
+def _bench_imports() -> dict[str, tuple[set[str], set[str]]]:
+    """module -> (suite.bench modules it imports at module level, those imported inside a
+    function or class), for every module of the suite.bench package."""
+    import ast
+    from pathlib import Path
+
+    folder = Path(bench.__file__).parent
+    found = {}
+    for path in sorted(folder.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        top = {node.module for node in tree.body
+               if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("suite.bench")}
+        every = {node.module for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("suite.bench")}
+        found[f"suite.bench.{path.stem}".removesuffix(".__init__")] = (top, every - top)
+    return found
+
+
+def test_the_bench_package_imports_one_way():
+    """The sections once imported each other in a circle hidden by function-local imports;
+    now every import between the package's modules is at module level, and they form no
+    cycle: core first, then the sections, then run and report, then the package."""
+    imports = _bench_imports()
+    assert {module: inner for module, (_, inner) in imports.items() if inner} == {}
+    assert imports["suite.bench.core"][0] == set()
+    done: set[str] = set()
+    pending = dict(imports)
+    while pending:  # peel off the modules whose imports are all done: a cycle never peels
+        ready = {module for module, (top, _) in pending.items() if top <= done}
+        assert ready, f"an import cycle among {sorted(pending)}"
+        done |= ready
+        for module in ready:
+            del pending[module]
+    # Nothing but the package itself depends on run or report.
+    for module, (top, _) in imports.items():
+        if module != "suite.bench":
+            assert not top & {"suite.bench.run", "suite.bench.report", "suite.bench"}, module
+
+
+@pytest.mark.parametrize("name", ["env_targets", "bullet", "safety_gym", "compare_stores"])
+def test_every_benchmark_script_is_a_module_with_its_options(name, capsys):
+    script = importlib.import_module(f"suite.bench.{name}")
+    with pytest.raises(SystemExit) as exit_info:
+        script.main(["--help"])
+    assert exit_info.value.code == 0
+    assert f"python -m suite.bench.{name}" in capsys.readouterr().out

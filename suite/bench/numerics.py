@@ -1,32 +1,37 @@
-"""`suite bench`'s ``numerics`` section: what the pinned kernels (suite.numerics) cost.
+"""The ``numerics`` section: what the pinned kernels (suite.numerics) cost.
 
 The libraries choose their kernels as they load, so the two settings cannot
 share a process: each repeat starts two fresh processes, one with the pins
 and one with ``SUITE_NUMERICS=native`` (this CPU's own kernels: its widest
 ATen and NumPy vectors, MKL's automatic branch), alternating which goes
 first, and each measures the learner's updates/s as the ``algos`` section
-does. The row's figure is the median of the paired ratios pinned / native:
-1 means pinning is free, 0.7 that a pinned update runs at 70 % of the native
-speed.
+does (:func:`child_main`). The row's figure is the median of the paired ratios
+pinned / native: 1 means pinning is free, 0.7 that a pinned update runs at 70 %
+of the native speed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import statistics
 import subprocess
 import sys
-from typing import TYPE_CHECKING
 
+import torch
+
+from suite.bench.core import DEFAULT_BUDGET, Budget, Row
+from suite.bench.learners import measure_updates
 from suite.numerics import MODE_VARIABLE, PINNED_ENVIRONMENT
-
-if TYPE_CHECKING:
-    from suite.bench import Budget, Row
 
 # The learners whose updates are timed: the shortest off-policy one, the study's
 # method, and an on-policy one (the rest share their kernels).
 NUMERICS_IDS = ("sac", "ds-ahp-sac", "ppo-lag")
+
+# What a fresh process runs: `import suite` (first, through the import) pins its kernels,
+# unless SUITE_NUMERICS=native.
+CHILD_CODE = "import sys; from suite.bench.numerics import child_main; child_main(sys.argv[1])"
 
 
 def _child_environment(pinned: bool) -> dict[str, str]:
@@ -48,7 +53,7 @@ def updates_per_second(algorithm_id: str, budget: Budget, *, pinned: bool) -> tu
         "update_episode_steps": budget.update_episode_steps,
     })
     finished = subprocess.run(
-        [sys.executable, "-m", "suite.bench_numerics", arguments],
+        [sys.executable, "-c", CHILD_CODE, arguments],
         env=_child_environment(pinned), capture_output=True, text=True, check=False,
     )
     if finished.returncode != 0:
@@ -59,8 +64,6 @@ def updates_per_second(algorithm_id: str, budget: Budget, *, pinned: bool) -> tu
 
 
 def measure_pinning_cost(algorithm_id: str, budget: Budget) -> list[Row]:
-    from suite.bench import Row
-
     ratios, pinned_rates, native_rates = [], [], []
     capabilities = {}
     for repeat in range(max(budget.update_repeats, 1)):
@@ -79,14 +82,9 @@ def measure_pinning_cost(algorithm_id: str, budget: Budget) -> list[Row]:
                 "x native", tuple(ratios), note, relative=False)]
 
 
-def _main(arguments: str) -> None:
-    import dataclasses
-
-    import torch
-
-    import suite  # noqa: F401  (pins, unless SUITE_NUMERICS=native)
-    from suite.bench import DEFAULT_BUDGET, measure_updates
-
+def child_main(arguments: str) -> None:
+    """The fresh process's side: one learner's updates/s under this process's kernels,
+    printed as a JSON line with torch's CPU capability."""
     settings = json.loads(arguments)
     algorithm_id = settings.pop("algorithm")
     torch.set_num_threads(1)
@@ -95,7 +93,3 @@ def _main(arguments: str) -> None:
                    if row.metric == "updates_per_second")
     print(json.dumps({"updates_per_second": updates.median,
                       "capability": torch.backends.cpu.get_cpu_capability()}))
-
-
-if __name__ == "__main__":
-    _main(sys.argv[1])

@@ -1,26 +1,27 @@
-"""Env throughput: SafeNav2D (NumPy) against BulletSafeNav, kinematic and dynamic (not a test).
+"""Env throughput: SafeNav2D (NumPy) against BulletSafeNav, kinematic and dynamic.
 
-Run as ``.venv/bin/python benchmarks/bench_bullet.py`` (``--hard`` for the
-20 m, 20-obstacle twins); ``suite bench`` measures every env, the algorithms
-and training in one run. The measuring is ``suite.bench``'s. Every env runs
-in the same process and run, one after another, unwrapped (the env's own
-cost), with seeded random actions drawn before timing; episodes that end are reset inside the timed loop, so resets
-count. Each figure is the median of several repeats, after one warm-up
-repeat; the ratio column is each env's speed over SafeNav2D's. SPEC 2.3
-measured about 33 k steps/s for the NumPy env and 13-15 k for a Bullet world
-with cylinder obstacles (single env). On a shared machine the absolute
-figures move with the load; the ratios, taken in one run, move less.
+Run as ``python -m suite.bench.bullet`` (``--hard`` for the 20 m, 20-obstacle
+twins); `suite bench --only envs` measures these and every other env as ratios
+to a baseline. Every env runs in the same process, one after another, unwrapped
+(the env's own cost), with seeded random actions drawn before timing (the
+measuring of :mod:`suite.bench.envs`); episodes that end are reset inside the
+timed loop, so resets count. Each figure is the median of several repeats,
+after one warm-up repeat; the last column is each env's speed over SafeNav2D's,
+the figure that moves least with the machine's load. SPEC 2.3 has the speeds
+measured when the Bullet world was built.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+from collections.abc import Sequence
 
 import gymnasium as gym
 
 import envs  # noqa: F401  # registers the ids
-from suite.bench import env_step_work, episode_length, repeated_rates
+from suite.bench.core import repeated_rates
+from suite.bench.envs import env_step_work, episode_length
 
 ENV_IDS = {  # label -> (15 m id, 20 m id)
     "SafeNav2D (NumPy)": ("SafeNav2D-v0", "SafeNav2DHard-v0"),
@@ -41,17 +42,18 @@ def median_rate(env_id: str, steps: int, repeats: int) -> float:
         env.close()
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m suite.bench.bullet",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--hard", action="store_true", help="the 20 m, 20-obstacle twins")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--steps", type=int, default=6000, help="steps per repeat (dynamic: / 5)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     rows = []
     for label, ids in ENV_IDS.items():
         env_id = ids[args.hard]
-        # The dynamic body is about 20x slower: fewer steps keep its repeats short.
+        # The dynamic body is far slower: fewer steps keep its repeats short.
         steps = args.steps // 5 if "Dynamic" in env_id else args.steps
         rows.append((label, env_id, median_rate(env_id, steps, args.repeats)))
 

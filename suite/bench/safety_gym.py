@@ -1,18 +1,18 @@
-"""SafetyPointGoal1 adapter throughput beside SafeNav2D, in one run (not a test).
+"""SafetyPointGoal1 adapter throughput beside SafeNav2D, in one run.
 
-Run as ``.venv/bin/python benchmarks/bench_safety_gym.py``. For each env, built
-with ``gym.make`` as the runner builds it (its wrappers included), it measures
-in the same process:
+Run as ``python -m suite.bench.safety_gym``. For each env, built with
+``gym.make`` as the runner builds it (its wrappers included), it measures in
+the same process:
 
 - steps per second: ``--steps`` random-action steps of one episode (no reset
   inside the timed loop), the median over ``--repeats`` episodes;
 - reset time: the median over ``--repeats`` unseeded resets (a new layout each),
   plus the first reset of the process on its own (MuJoCo compiles its first
-  model, about 2 s);
+  model then);
 - the random policy's cost rate, as a sanity figure for the 0/1 cost.
 
 Actions are drawn before timing. A MuJoCo reset rebuilds the whole model from
-XML, which is why its resets cost about 10^4 steps of SafeNav2D.
+XML, which is why its resets are worth measuring apart (SPEC 2.4).
 """
 
 from __future__ import annotations
@@ -21,12 +21,10 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
+from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from anywhere
 
 import envs  # noqa: F401  # registers the ids
 from envs import safety_gym
@@ -67,11 +65,12 @@ def measure(env_id: str, kwargs: dict, steps: int, repeats: int) -> dict[str, fl
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m suite.bench.safety_gym",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1000, help="steps per timed episode")
     parser.add_argument("--repeats", type=int, default=7)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if not safety_gym.is_available():
         sys.exit(f"Safety-Gymnasium is not installed; {safety_gym.INSTALL_HINT}")
 

@@ -1,4 +1,4 @@
-"""`suite bench`'s ``floor`` section: each learner's update against its arithmetic floor.
+"""The ``floor`` section: each learner's update against its arithmetic floor.
 
 The floor of one update is the time its matrix products would take if the CPU
 ran them at the rate it sustains on a large matrix product: count the
@@ -33,22 +33,33 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from suite.bench import BenchConfig, Budget, Row
+import numpy as np
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from algos.common.products import COUNTER
+from suite.batched import seed_batched_class
+from suite.bench.core import BENCH_TASK, Budget, Row
+from suite.bench.learners import BenchConfig, TimedUpdates, build_algorithm, train_until_learned
+from suite.memory import keep_freed_memory
+from suite.rollout import train
+from suite.runner import Job, make_env, resolve
+from suite.seeding import run_seeds
+from suite.types import Transition
 
 PEAK_SIZE = 1024
 UPDATE_SHAPE = (256, 64, 64)  # (rows, inner, columns)
+# The products MatmulCounter counts: (a, b) are args 0 and 1, or 1 and 2 after a bias.
+_PRODUCTS = (torch.ops.aten.mm, torch.ops.aten.bmm)
+_BIASED_PRODUCTS = (torch.ops.aten.addmm, torch.ops.aten.baddbmm)
 
 
 def matmul_flops_per_second(rows: int, inner: int, columns: int, *, seconds: float = 0.2,
                             repeats: int = 5, backend: str = "torch") -> float:
     """Median float32 FLOP/s of (rows x inner) @ (inner x columns) on this thread, by
     ``torch.mm`` (``backend="torch"``) or ``numpy.matmul`` (``"numpy"``)."""
-    import numpy as np
-    import torch
-
     a, b = torch.randn(rows, inner), torch.randn(inner, columns)
     out = torch.empty(rows, columns)
     if backend == "numpy":
@@ -78,43 +89,38 @@ def matmul_flops_per_second(rows: int, inner: int, columns: int, *, seconds: flo
     return statistics.median(rates)
 
 
-def matmul_counter():
-    """A fresh :class:`MatmulCounter` (torch imported only when one is needed)."""
-    import torch
-    from torch.utils._python_dispatch import TorchDispatchMode
+class MatmulCounter(TorchDispatchMode):
+    """FLOPs of the matrix products run while it is active, forward and backward:
+    ``flops`` torch's (``mm``, ``addmm``, ``bmm``, ``baddbmm``), ``numpy_flops`` those of
+    :mod:`algos.common.products`."""
 
-    aten = torch.ops.aten
+    def __init__(self) -> None:
+        super().__init__()
+        self.flops = 0
+        self.numpy_flops = 0
 
-    from algos.common.products import COUNTER
+    def __enter__(self):
+        COUNTER.enabled, COUNTER.multiply_adds = True, 0
+        return super().__enter__()
 
-    class MatmulCounter(TorchDispatchMode):
-        """FLOPs of the matrix products run while it is active, forward and backward:
-        ``flops`` torch's, ``numpy_flops`` those of :mod:`algos.common.products`."""
+    def __exit__(self, *exc_info):
+        COUNTER.enabled = False
+        self.numpy_flops = 2 * COUNTER.multiply_adds
+        return super().__exit__(*exc_info)
 
-        def __init__(self) -> None:
-            super().__init__()
-            self.flops = 0
-            self.numpy_flops = 0
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        packet = getattr(func, "overloadpacket", None)
+        if packet in _PRODUCTS:
+            a, b = args[0], args[1]
+            self.flops += 2 * a.numel() * b.shape[-1]
+        elif packet in _BIASED_PRODUCTS:
+            a, b = args[1], args[2]
+            self.flops += 2 * a.numel() * b.shape[-1]
+        return func(*args, **(kwargs or {}))
 
-        def __enter__(self):
-            COUNTER.enabled, COUNTER.multiply_adds = True, 0
-            return super().__enter__()
 
-        def __exit__(self, *exc_info):
-            COUNTER.enabled = False
-            self.numpy_flops = 2 * COUNTER.multiply_adds
-            return super().__exit__(*exc_info)
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            packet = getattr(func, "overloadpacket", None)
-            if packet in (aten.mm, aten.bmm):
-                a, b = args[0], args[1]
-                self.flops += 2 * a.numel() * b.shape[-1]
-            elif packet in (aten.addmm, aten.baddbmm):
-                a, b = args[1], args[2]
-                self.flops += 2 * a.numel() * b.shape[-1]
-            return func(*args, **(kwargs or {}))
-
+def matmul_counter() -> MatmulCounter:
+    """A fresh :class:`MatmulCounter`."""
     return MatmulCounter()
 
 
@@ -150,9 +156,6 @@ def measure_floor(
 ) -> list[Row]:
     """One learned update of ``algorithm_id`` on nav2d (or as ``config`` says) against the
     time of its products at ``rates``."""
-    from suite.bench import Row, TimedUpdates, build_algorithm, train_until_learned
-    from suite.rollout import train
-
     algorithm, env, _ = (
         build_algorithm(algorithm_id) if config is None
         else build_algorithm(algorithm_id, config.task, config.overrides)
@@ -205,15 +208,6 @@ def rates_text(rates: dict[str, float]) -> str:
 
 def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, float]) -> list[Row]:
     """One update of a seed batch (K = ``budget.batch_members``) against its floor."""
-    import numpy as np
-
-    from suite.batched import seed_batched_class
-    from suite.bench import BENCH_TASK, Row
-    from suite.memory import keep_freed_memory
-    from suite.runner import Job, make_env, resolve
-    from suite.seeding import run_seeds
-    from suite.types import Transition
-
     keep_freed_memory()  # as suite.batched.train_seed_batched
     members = budget.batch_members
     resolved = resolve(Job(BENCH_TASK, algorithm_id, 0))

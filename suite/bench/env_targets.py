@@ -1,14 +1,13 @@
-"""Env throughput: SafeNav2D steps per second, single env and vector env (not a test).
+"""SafeNav2D steps per second, single env and vector env, against the speed targets.
 
-Run as ``.venv/bin/python benchmarks/bench_envs.py``; ``suite bench`` measures
-this and every other env, the algorithms and training in one run, as ratios
-to a baseline. This script keeps the targets below and fixed work per repeat.
-The measuring is ``suite.bench``'s: random actions drawn before timing;
-episodes that end are reset inside the timed loop (the vector env resets
-itself), so resets count. Steps per second are world-steps: one vector call at
-N worlds counts N. Each figure is the median of several repeats, after one
-warm-up. Targets (2-core machine): >= 30 000 steps/s for one unwrapped
-SafeNav2DEnv, >= 400 000 world-steps/s for the vector env at N = 256.
+Run as ``python -m suite.bench.env_targets``. Unlike `suite bench`'s ``envs``
+section (every env, as ratios to a baseline), it does fixed work per repeat and
+says whether each row meets its target: >= 30 000 steps/s for one unwrapped
+SafeNav2DEnv, >= 400 000 world-steps/s for the vector env at N = 256 (set for a
+2-core machine). The measuring is :mod:`suite.bench.envs`': random actions drawn
+before timing; episodes that end are reset inside the timed loop (the vector env
+resets itself), so resets count. One vector call at N worlds counts N
+world-steps. Each figure is the median of several repeats, after one warm-up.
 """
 
 from __future__ import annotations
@@ -16,12 +15,14 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+from collections.abc import Sequence
 
 import gymnasium as gym
 
 import envs  # noqa: F401  # registers the ids
 from envs.nav2d import SafeNav2DVectorEnv
-from suite.bench import env_step_work, episode_length, repeated_rates, vector_step_work
+from suite.bench.core import repeated_rates
+from suite.bench.envs import env_step_work, episode_length, vector_step_work
 
 TARGETS = {"single": 30_000, 256: 400_000}
 ONCE = 1e-9  # min_seconds for repeated_rates: one warm-up call, then the repeats
@@ -39,12 +40,13 @@ def vector_env_rate(env_id: str, num_worlds: int, calls: int, repeats: int) -> f
     return statistics.median(repeated_rates(work, repeats=repeats, min_seconds=ONCE, units=calls))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m suite.bench.env_targets",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--env-id", default="SafeNav2D-v0")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--world-steps", type=int, default=30_000, help="per repeat and row")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     load_before = os.getloadavg()[0]
     rows: list[tuple[str, float, int | None]] = []

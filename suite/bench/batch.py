@@ -1,4 +1,4 @@
-"""`suite bench`'s ``batch`` section: K seeds trained as one batched ensemble against one seed.
+"""The ``batch`` section: K seeds trained as one batched ensemble against one seed.
 
 For every algorithm with a seed-batched class, each repeat trains one seed
 alone (:func:`suite.runner.execute`, a batch of one) and then K seeds (the first of them
@@ -20,14 +20,13 @@ runs can take a little more than this ratio says.
 from __future__ import annotations
 
 import dataclasses
+import statistics
 import time
-from typing import TYPE_CHECKING
 
+from suite.batched import train_seed_batched
+from suite.bench.core import BENCH_TASK, Budget, Row
 from suite.registry import ALGORITHMS, TASKS, register_task
 from suite.runner import Job, execute
-
-if TYPE_CHECKING:
-    from suite.bench import Budget, Row
 
 BATCH_TASK = "nav2d-bench-batch"  # nav2d without the held-out evaluation
 
@@ -45,7 +44,8 @@ def _bench_task() -> str:
     if BATCH_TASK not in TASKS.ids():
         register_task(
             dataclasses.replace(
-                TASKS.get("nav2d"), id=BATCH_TASK, eval_episodes=0, description="suite bench only"
+                TASKS.get(BENCH_TASK), id=BATCH_TASK, eval_episodes=0,
+                description="suite bench only",
             )
         )
     return BATCH_TASK
@@ -58,9 +58,6 @@ def _timed(run) -> tuple[float, float]:
 
 
 def measure_seed_batch(algorithm_id: str, budget: Budget) -> list[Row]:
-    from suite.batched import train_seed_batched
-    from suite.bench import Row
-
     task = _bench_task()
     members = budget.batch_members
     overrides = (("warmup_steps", budget.batch_warmup_steps),)
@@ -77,8 +74,8 @@ def measure_seed_batch(algorithm_id: str, budget: Budget) -> list[Row]:
     note = (
         f"{budget.batch_episodes} episodes per seed on nav2d, learning from step "
         f"{budget.batch_warmup_steps}; paired repeats; one seed "
-        f"{_median([s[0] for s in singles]):.1f} s wall, the batch "
-        f"{_median([b[0] for b in batches]):.1f} s"
+        f"{statistics.median([s[0] for s in singles]):.1f} s wall, the batch "
+        f"{statistics.median([b[0] for b in batches]):.1f} s"
     )
     variant = f"K={members} vs 1 seed"
     return [
@@ -87,9 +84,3 @@ def measure_seed_batch(algorithm_id: str, budget: Budget) -> list[Row]:
         Row("batch", algorithm_id, variant, "cpu_time_ratio", "x one seed", cpu, note,
             relative=False),
     ]
-
-
-def _median(values: list[float]) -> float:
-    ordered = sorted(values)
-    middle = len(ordered) // 2
-    return ordered[middle] if len(ordered) % 2 else 0.5 * (ordered[middle - 1] + ordered[middle])

@@ -1,7 +1,9 @@
-"""Two results stores, run against run: the same protocol trained twice (e.g. seed-batched
-against unbatched), per algorithm, per seed, SR, VR and held-out SR, with Welch's p.
+"""Two results stores, run against run: SR, VR and held-out SR, with Welch's p.
 
-    python benchmarks/compare_stores.py results/nav2d.db results/main_batched.db [--task nav2d]
+The same protocol trained twice (by two code versions, say), per algorithm over
+its seeds.
+
+    python -m suite.bench.compare_stores results/nav2d.db results/other.db [--task nav2d]
 
 Prints a Markdown table. Only default-variant runs at the task's full budget count.
 """
@@ -9,6 +11,7 @@ Prints a Markdown table. Only default-variant runs at the task's full budget cou
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 
 import numpy as np
 from scipy import stats
@@ -37,12 +40,13 @@ def per_seed_metrics(path: str, task_id: str) -> dict[str, dict[int, dict[str, f
     return found
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m suite.bench.compare_stores",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("first")
     parser.add_argument("second")
     parser.add_argument("--task", default="nav2d")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     first, second = per_seed_metrics(args.first, args.task), per_seed_metrics(args.second, args.task)
     print(f"| algorithm | metric | {args.first} | {args.second} | Welch p |")
     print("|---|---|---|---|---|")
