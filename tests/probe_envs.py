@@ -288,3 +288,26 @@ class RandomLengthEnv(gym.Env):
         self._obs = self.np_random.uniform(-1.0, 1.0, 3).astype(np.float32)
         info = {"cost": cost} if self.report_cost else {}
         return self._obs.copy(), reward, False, self._steps >= self._length, info
+
+
+class WideBanditEnv(gym.Env):
+    """One step with the action box [0, 2] x [-2, 2] (not the unit box) and reward
+    -(a_0 - 1.5)^2, keeping every action it is given in ``actions``: a learner's actions
+    must be scaled into the box and stored in the unit box."""
+
+    metadata: ClassVar[dict] = {"render_modes": []}
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.action_space = gym.spaces.Box(
+            np.array([0.0, -2.0], np.float32), np.array([2.0, 2.0], np.float32)
+        )
+        self.actions: list[np.ndarray] = []
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.actions.append(np.array(action))
+        return np.zeros(1, np.float32), -float((action[0] - 1.5) ** 2), True, False, {"cost": 0.0}

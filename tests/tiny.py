@@ -28,3 +28,14 @@ FAST_SAC = {
     "alpha_lr": 3e-3,
     "tau": 0.05,
 }
+
+# SAC-family settings for smoke runs on SafeNav2D: tiny networks and a short warm-up.
+NAV2D_TINY = {
+    "actor_hidden": (16,),
+    "critic_hidden": (16,),
+    "batch_size": 32,
+    "warmup_steps": 60,
+    "update_every": 2,
+}
+# A fixed temperature of zero: the SAC family without its entropy terms.
+NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}

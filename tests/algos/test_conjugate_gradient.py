@@ -93,6 +93,14 @@ def _tiny_policy() -> tuple[GaussianPolicy, torch.Tensor]:
     return policy, obs
 
 
+def _fisher_product(policy: GaussianPolicy, obs: torch.Tensor, damping: float):
+    """v -> (H + damping I) v, H the Hessian of the mean KL to ``policy`` as it is now."""
+    with torch.no_grad():
+        old_mean, old_log_std = policy(obs)
+    mean_kl = policy_kl(old_mean, old_log_std, policy, obs).mean()
+    return fisher_vector_product(mean_kl, list(policy.parameters()), damping=damping)
+
+
 def test_fisher_vector_product_matches_the_explicit_hessian_of_the_mean_kl():
     policy, obs = _tiny_policy()
     names = [name for name, _ in policy.named_parameters()]
@@ -123,20 +131,14 @@ def test_fisher_vector_product_matches_the_explicit_hessian_of_the_mean_kl():
     for _ in range(3):  # the graph is reused for several products
         vector = torch.randn(theta_old.shape, generator=generator, dtype=torch.float64)
         torch.testing.assert_close(product(vector), hessian @ vector + damping * vector)
-    undamped = fisher_vector_product(
-        policy_kl(old_mean, old_log_std, policy, obs).mean(), list(policy.parameters()), damping=0.0
-    )
-    torch.testing.assert_close(undamped(vector), hessian @ vector)
+    torch.testing.assert_close(_fisher_product(policy, obs, damping=0.0)(vector), hessian @ vector)
 
 
 def test_fisher_matches_the_closed_form_for_the_log_std():
     # For N(mu, sigma^2) the Fisher information of log sigma is 2 per action dimension,
     # state-independent: the log_std block of H is 2 I.
     policy, obs = _tiny_policy()
-    with torch.no_grad():
-        old_mean, old_log_std = policy(obs)
-    mean_kl = policy_kl(old_mean, old_log_std, policy, obs).mean()
-    product = fisher_vector_product(mean_kl, list(policy.parameters()), damping=0.0)
+    product = _fisher_product(policy, obs, damping=0.0)
     unit = torch.zeros_like(flat_parameters(policy))
     unit[0] = 1.0  # the first log_std entry (log_std comes first in parameters())
     column = product(unit)
@@ -146,10 +148,7 @@ def test_fisher_matches_the_closed_form_for_the_log_std():
 
 def test_cg_with_fisher_products_solves_the_damped_system():
     policy, obs = _tiny_policy()
-    with torch.no_grad():
-        old_mean, old_log_std = policy(obs)
-    mean_kl = policy_kl(old_mean, old_log_std, policy, obs).mean()
-    product = fisher_vector_product(mean_kl, list(policy.parameters()), damping=0.1)
+    product = _fisher_product(policy, obs, damping=0.1)
     b = torch.randn(
         flat_parameters(policy).shape,
         generator=torch.Generator().manual_seed(2),

@@ -177,9 +177,9 @@ class _ObsValue(nn.Module):
         return 10.0 * obs[:, 0]
 
 
-def test_collector_bootstraps_with_the_value_of_next_obs_at_truncation_and_at_the_cut():
-    policy = GaussianPolicy(1, 1, hidden=(4,))
-    collector = RolloutCollector(
+def _collector(policy: GaussianPolicy) -> RolloutCollector:
+    """A 4-step collector on a 1-D box whose value networks are V(obs) = 10 obs."""
+    return RolloutCollector(
         policy=policy,
         value_reward=_ObsValue(),
         value_cost=_ObsValue(),
@@ -188,6 +188,11 @@ def test_collector_bootstraps_with_the_value_of_next_obs_at_truncation_and_at_th
         rollout_length=4,
         generator=torch_generator(0),
     )
+
+
+def test_collector_bootstraps_with_the_value_of_next_obs_at_truncation_and_at_the_cut():
+    policy = GaussianPolicy(1, 1, hidden=(4,))
+    collector = _collector(policy)
     # obs 0.1 -> 0.2 (truncated, next_obs 0.7), then 0.3 -> 0.4 -> 0.5 (cut, next_obs 0.6)
     steps = [(0.1, 0.7, True), (0.3, 0.4, False), (0.4, 0.5, False), (0.5, 0.6, False)]
     for index, (obs, next_obs, truncated) in enumerate(steps):
@@ -219,15 +224,7 @@ def test_collector_bootstraps_with_the_value_of_next_obs_at_truncation_and_at_th
 
 
 def test_collector_refuses_an_observe_that_does_not_follow_its_act():
-    collector = RolloutCollector(
-        policy=GaussianPolicy(1, 1, hidden=(4,)),
-        value_reward=_ObsValue(),
-        value_cost=_ObsValue(),
-        action_scale=ActionScale(np.array([-1.0], np.float32), np.array([1.0], np.float32)),
-        obs_dim=1,
-        rollout_length=4,
-        generator=torch_generator(0),
-    )
+    collector = _collector(GaussianPolicy(1, 1, hidden=(4,)))
     zero = np.zeros(1, np.float32)
     with pytest.raises(RuntimeError, match="act"):
         collector.observe(Transition(zero, zero, 0.0, 0.0, zero, False, False), [])

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
-from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -29,6 +28,7 @@ from suite.batched import train_lockstep
 from suite.config import build_config
 from suite.errors import ConfigError, SuiteError
 from suite.types import TaskSpec, Transition
+from tests.algos.by_hand import seeded_transitions
 from tests.probe_envs import (
     PROBE_ENVS,
     BanditEnv,
@@ -36,19 +36,16 @@ from tests.probe_envs import (
     ContextualBanditEnv,
     OneStepEnv,
     TwoStepEnv,
+    WideBanditEnv,
 )
 from tests.states import assert_states_equal
-from tests.tiny import FAST_SAC
-
-# Other test files import it from here under its old name.
-_assert_states_equal = assert_states_equal
+from tests.tiny import FAST_SAC, NO_ENTROPY
 
 TASK = TaskSpec(id="probe", env_id="probe", episodes=100)
 
 # Small and fast: the probe envs need few parameters, and updates at every
 # step with a larger tau let the tests converge in a few hundred updates.
 FAST = {**FAST_SAC}
-NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}
 
 
 def _sac(env: gym.Env, seeds=(0,), **overrides) -> SAC:
@@ -366,29 +363,8 @@ def test_warmup_actions_are_uniform_from_the_rng():
     assert abs(actions.mean()) < 0.05 and actions.std() == pytest.approx(1 / math.sqrt(3), abs=0.03)
 
 
-class _WideBanditEnv(gym.Env):
-    """A bandit with non-unit action bounds, to exercise the action scaling."""
-
-    metadata: ClassVar[dict] = {"render_modes": []}
-
-    def __init__(self):
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self.action_space = gym.spaces.Box(
-            np.array([0.0, -2.0], np.float32), np.array([2.0, 2.0], np.float32)
-        )
-        self.actions = []
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        return np.zeros(1, np.float32), {}
-
-    def step(self, action):
-        self.actions.append(np.array(action))
-        return np.zeros(1, np.float32), -float((action[0] - 1.5) ** 2), True, False, {"cost": 0.0}
-
-
 def test_actions_are_scaled_to_the_action_space():
-    env = _WideBanditEnv()
+    env = WideBanditEnv()
     sac = _sac(env, warmup_steps=32)
     _train(env, sac, episodes=80)
     actions = np.array(env.actions)
@@ -412,20 +388,9 @@ def _filled_learner(seeds, config, obs_dim=5, act_dim=2):
     )
     batches = []
     for seed in seeds:
-        data = np.random.default_rng(1000 + seed)
         buffer = ReplayBuffer(obs_dim, act_dim, 64)
-        for _ in range(64):
-            buffer.add(
-                Transition(
-                    obs=data.uniform(-1, 1, obs_dim).astype(np.float32),
-                    action=data.uniform(-1, 1, act_dim).astype(np.float32),
-                    reward=float(data.normal()),
-                    cost=float(data.random() < 0.1),
-                    next_obs=data.uniform(-1, 1, obs_dim).astype(np.float32),
-                    terminated=bool(data.random() < 0.1),
-                    truncated=bool(data.random() < 0.05),
-                )
-            )
+        for transition in seeded_transitions(seed, 64, obs_dim, act_dim, cost_rate=0.1):
+            buffer.add(transition)
         batches.append(buffer.batch(np.arange(config.batch_size)))
     return learner, batches
 

@@ -1,8 +1,8 @@
-"""SAC-Lagrangian (SPEC 4.3, algos.sac_lag), both forms: the loss maths by hand (on (B,) and
-with a member axis), gradient flow, the multiplier, learning on probe envs, the settings shared
-with DS-AHP-SAC's ``no-ds`` ablation, and the member axis: members never mix, a member does not
-depend on the others' seeds or on K, runs are deterministic and resume from a checkpoint
-exactly, a finished member keeps its final policy; configs and the registry.
+"""SAC-Lagrangian (SPEC 4.3, algos.sac_lag), both forms: the multiplier, learning on probe
+envs, the settings shared with DS-AHP-SAC's ``no-ds`` ablation, and the member axis: members
+never mix, a member does not depend on the others' seeds or on K, runs are deterministic
+and resume from a checkpoint exactly, a finished member keeps its final policy; configs and
+the registry. The loss maths: test_sac_lag_losses.py.
 
 Runs go through :func:`suite.batched.train_lockstep` (one seed is K = 1)."""
 
@@ -19,50 +19,33 @@ import torch
 
 import envs  # noqa: F401  (registers SafeNav2D-v0 and SafeNav2DHard-v0)
 from algos import STUDY_MULTIPLIER
-from algos.common.buffers import ReplayBuffer
 from algos.common.lagrange import MULTIPLIER_FIELDS
-from algos.common.networks import frozen_parameters
-from algos.common.sac_family import DeterministicActorPolicy, MemberBatch, actor_loss
-from algos.sac_lag import (
-    SACLagrangian,
-    SACLagrangianConfig,
-    SACLagrangianLearner,
-    SACLagrangianSingleConfig,
-    cost_target,
-    lagrangian_actor_loss,
-    penalised_target,
-)
+from algos.common.sac_family import DeterministicActorPolicy
+from algos.sac_lag import SACLagrangian, SACLagrangianConfig, SACLagrangianSingleConfig
 from suite.batched import train_lockstep
 from suite.config import build_config
 from suite.errors import ConfigError, SuiteError
 from suite.registry import ALGORITHMS
 from suite.runner import Job, resolve
 from suite.types import EpisodeRecord, TaskSpec, Transition
+from tests.algos.sac_lag_setup import (
+    SEPARATE,
+    SINGLE,
+    make_learner,
+    member_batch,
+    sac_lag_config,
+)
+from tests.lockstep import Lockstep
 from tests.probe_envs import ChainEnv, TradeoffBanditEnv, constant_cost_env
-from tests.tiny import FAST_SAC
+from tests.states import assert_states_equal
+from tests.tiny import NAV2D_TINY, NO_ENTROPY
 
 TASK = TaskSpec(id="probe", env_id="probe", episodes=100)  # cost_limit 0.30 per step
-SEPARATE, SINGLE = "separate-cost-critic", "penalised-reward"
 FORMS = [SEPARATE, SINGLE]
-EPS = float(torch.finfo(torch.float32).eps)
-
-FAST = {**FAST_SAC, "buffer_capacity": 5000}
-NO_ENTROPY = {"autotune_alpha": False, "initial_alpha": 0.0}
 # For SafeNav2D runs: tiny networks and a short warm-up.
-TINY = {
-    "actor_hidden": (16,),
-    "critic_hidden": (16,),
-    "batch_size": 32,
-    "warmup_steps": 60,
-    "update_every": 2,
-    "buffer_capacity": 2000,
-}
+TINY = {**NAV2D_TINY, "buffer_capacity": 2000}
 COMMON_KEYS = {"lam", "lam_at_clip", "critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "alpha_loss"}
 COST_KEYS = {"cost_critic_loss", "q_cost_mean"}
-
-
-def _config(**overrides) -> SACLagrangianConfig:
-    return SACLagrangianConfig(**{**FAST, **overrides})
 
 
 def _agent(env: gym.Env, seeds=(0,), task: TaskSpec = TASK, **overrides) -> SACLagrangian:
@@ -70,7 +53,7 @@ def _agent(env: gym.Env, seeds=(0,), task: TaskSpec = TASK, **overrides) -> SACL
         observation_space=env.observation_space,
         action_space=env.action_space,
         task=task,
-        config=_config(**overrides),
+        config=sac_lag_config(**overrides),
         rngs=[np.random.default_rng(seed) for seed in seeds],
     )
 
@@ -79,46 +62,6 @@ def _train(env_factory, agent: SACLagrangian, episodes: int, seeds=(0,), **kwarg
     """``train_lockstep`` with a fresh env per member; one TrainResult per member."""
     envs_ = [env_factory() for _ in seeds]
     return train_lockstep(envs_, agent, episodes=episodes, seeds=list(seeds), **kwargs)
-
-
-def _transitions(count: int, obs_dim: int = 1, act_dim: int = 1, seed: int = 0):
-    """``count`` random transitions (costs in [0, 1), 10 % terminated, 10 % truncated)."""
-    rng = np.random.default_rng(seed)
-    for _ in range(count):
-        yield Transition(
-            rng.uniform(-1, 1, size=obs_dim).astype(np.float32),
-            rng.uniform(-1, 1, size=act_dim).astype(np.float32),
-            float(rng.normal()),
-            float(rng.uniform() < 0.4) * rng.uniform(),
-            rng.uniform(-1, 1, size=obs_dim).astype(np.float32),
-            bool(rng.uniform() < 0.1),
-            bool(rng.uniform() < 0.1),
-        )
-
-
-def _member_batch(seeds, batch_size: int = 32, obs_dim: int = 1, act_dim: int = 1) -> MemberBatch:
-    """Member k's mini-batch from a replay of random transitions seeded ``seeds[k]``."""
-    batches = []
-    for seed in seeds:
-        buffer = ReplayBuffer(obs_dim, act_dim, capacity=256)
-        for transition in _transitions(128, obs_dim, act_dim, seed):
-            buffer.add(transition)
-        batches.append(buffer.sample(batch_size, np.random.default_rng(seed)))
-    return MemberBatch.stack(batches)
-
-
-def _learner(config: SACLagrangianConfig, seeds, obs_dim: int = 1, act_dim: int = 1):
-    learner, _ = SACLagrangianLearner.from_rngs(
-        obs_dim=obs_dim,
-        act_dim=act_dim,
-        config=config,
-        rngs=[np.random.default_rng(seed) for seed in seeds],
-    )
-    return learner
-
-
-def _noise(members: int, batch_size: int, act_dim: int = 1, seed: int = 0) -> torch.Tensor:
-    return torch.randn(members, batch_size, act_dim, generator=torch.Generator().manual_seed(seed))
 
 
 def _mean_q(agent: SACLagrangian, first_head: int, obs: np.ndarray, samples: int = 64) -> float:
@@ -135,258 +78,6 @@ def _mean_q(agent: SACLagrangian, first_head: int, obs: np.ndarray, samples: int
 
 def _record(cost: float, length: int, episode: int = 0) -> EpisodeRecord:
     return EpisodeRecord(episode, 0.0, cost, length, int(cost > 0), False, 0, length)
-
-
-def _assert_states_equal(a, b):
-    """Nested containers of tensors and plain values, equal exactly."""
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys()
-        for key in a:
-            _assert_states_equal(a[key], b[key])
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b)
-        for x, y in zip(a, b):
-            _assert_states_equal(x, y)
-    else:
-        assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
-
-
-# -- the loss maths, by hand ----------------------------------------------------------------------
-
-
-def _hand_batch():
-    """Rows: terminated, truncated, ordinary; rewards 1, 0.5, -1; costs 0.2, 0.3, 0."""
-    buffer = ReplayBuffer(obs_dim=1, act_dim=1, capacity=8)
-    zero = np.zeros(1, dtype=np.float32)
-    for reward, cost, terminated, truncated in [
-        (1.0, 0.2, True, False),
-        (0.5, 0.3, False, True),
-        (-1.0, 0.0, False, False),
-    ]:
-        buffer.add(Transition(zero, zero, reward, cost, zero, terminated, truncated))
-    return buffer.batch(np.arange(3))
-
-
-NEXT_Q1 = torch.tensor([5.0, 2.0, 4.0])
-NEXT_Q2 = torch.tensor([6.0, 3.0, 1.0])
-
-
-@pytest.mark.parametrize(
-    ("aggregation", "next_values"),
-    [("max", [6.0, 3.0, 4.0]), ("min", [5.0, 2.0, 1.0]), ("mean", [5.5, 2.5, 2.5])],
-)
-def test_cost_target_by_hand_terminated_truncated_and_no_entropy(aggregation, next_values):
-    batch = _hand_batch()
-    target = cost_target(
-        batch.cost, batch.done, NEXT_Q1, NEXT_Q2, gamma=0.9, aggregation=aggregation
-    )
-    expected = [
-        0.2,  # terminated: the cost only, no bootstrap
-        0.3 + 0.9 * next_values[1],  # truncated: bootstraps through the time limit
-        0.0 + 0.9 * next_values[2],
-    ]
-    np.testing.assert_allclose(target.numpy(), expected, rtol=4 * EPS)
-    # The default is the max (SACLagrangianConfig.cost_aggregation), and the
-    # function takes no alpha or log pi at all: there is no entropy term to add.
-    default = cost_target(batch.cost, batch.done, NEXT_Q1, NEXT_Q2, gamma=0.9)
-    np.testing.assert_allclose(default.numpy(), [0.2, 0.3 + 2.7, 3.6], rtol=4 * EPS)
-    assert SACLagrangianConfig().cost_aggregation == "max"
-
-
-def test_penalised_target_by_hand():
-    batch = _hand_batch()
-    next_log_prob = torch.tensor([0.3, -1.0, 0.5])
-    gamma, alpha, lam = 0.9, 0.1, 1.2
-    target = penalised_target(
-        batch.reward,
-        batch.cost,
-        batch.done,
-        NEXT_Q1,
-        NEXT_Q2,
-        next_log_prob,
-        gamma=gamma,
-        alpha=alpha,
-        lam=lam,
-    )
-    expected = [
-        1.0 - lam * 0.2,  # terminated: the penalised reward only
-        (0.5 - lam * 0.3) + gamma * (2.0 - alpha * -1.0),  # truncated: min 2, entropy bonus
-        (-1.0 - lam * 0.0) + gamma * (1.0 - alpha * 0.5),
-    ]
-    np.testing.assert_allclose(target.numpy(), expected, rtol=8 * EPS)
-    # lam = 0 is SAC's target (4.1a) on the reward alone.
-    plain = penalised_target(
-        batch.reward,
-        batch.cost,
-        batch.done,
-        NEXT_Q1,
-        NEXT_Q2,
-        next_log_prob,
-        gamma=gamma,
-        alpha=alpha,
-        lam=0.0,
-    )
-    np.testing.assert_allclose(plain.numpy(), [1.0, 0.5 + 1.89, -1.0 + 0.855], rtol=8 * EPS)
-
-
-@pytest.mark.parametrize("aggregation", ["max", "min", "mean"])
-def test_actor_loss_and_its_gradient_by_hand(aggregation):
-    log_prob = torch.tensor([-1.0, 0.5], requires_grad=True)
-    q1 = torch.tensor([2.0, 1.0], requires_grad=True)
-    q2 = torch.tensor([3.0, 0.0], requires_grad=True)
-    cost_q1 = torch.tensor([0.4, 2.0], requires_grad=True)
-    cost_q2 = torch.tensor([1.0, 1.0], requires_grad=True)
-    alpha, lam = 0.5, 0.3
-    loss = lagrangian_actor_loss(
-        log_prob, q1, q2, cost_q1, cost_q2, alpha=alpha, lam=lam, aggregation=aggregation
-    )
-    cost_value = {"max": [1.0, 2.0], "min": [0.4, 1.0], "mean": [0.7, 1.5]}[aggregation]
-    # Row 1: 0.5 * -1 - min(2, 3) + 0.3 * agg; row 2: 0.5 * 0.5 - min(1, 0) + 0.3 * agg.
-    by_hand = ((-0.5 - 2.0 + lam * cost_value[0]) + (0.25 - 0.0 + lam * cost_value[1])) / 2
-    assert loss.item() == pytest.approx(by_hand, rel=8 * EPS)
-    loss.backward()
-    batch = 2
-    # d/d log pi = alpha / B; d/d Q_r^i = -1 / B where Q_r^i is the min of its row.
-    np.testing.assert_allclose(log_prob.grad.numpy(), [alpha / batch] * 2)
-    np.testing.assert_allclose(q1.grad.numpy(), [-1 / batch, 0.0])
-    np.testing.assert_allclose(q2.grad.numpy(), [0.0, -1 / batch])
-    # d/d Q_c^i = lam / B times d agg / d Q_c^i.
-    share = {
-        "max": ([0.0, 1.0], [1.0, 0.0]),
-        "min": ([1.0, 0.0], [0.0, 1.0]),
-        "mean": ([0.5, 0.5], [0.5, 0.5]),
-    }[aggregation]
-    np.testing.assert_allclose(cost_q1.grad.numpy(), np.array(share[0]) * lam / batch, rtol=4 * EPS)
-    np.testing.assert_allclose(cost_q2.grad.numpy(), np.array(share[1]) * lam / batch, rtol=4 * EPS)
-    # lam = 0 is SAC's actor loss (4.1c).
-    zero = lagrangian_actor_loss(log_prob, q1, q2, cost_q1, cost_q2, alpha=alpha, lam=0.0)
-    assert torch.equal(zero, actor_loss(log_prob, torch.minimum(q1, q2), alpha))
-
-
-def test_the_loss_functions_take_a_leading_member_axis():
-    """(K, B) inputs with alpha (K, 1) and lam (K, 1) or (K,) give, row k, what (B,) inputs
-    with member k's alpha and lam give: the targets are elementwise (bit for bit); the actor
-    loss is a mean over B (its rounding bound: B ulps of the largest term)."""
-    generator = torch.Generator().manual_seed(0)
-    members, batch = 3, 9
-    reward, cost, next_log_prob, log_prob = torch.randn(4, members, batch, generator=generator)
-    done = (torch.rand(members, batch, generator=generator) < 0.3).float()
-    q = torch.randn(members, 4, batch, generator=generator)
-    alpha, lam = torch.tensor([0.1, 1.0, 2.0]), torch.tensor([0.0, 0.7, 1.5])
-    for aggregation in ("min", "mean", "max"):
-        targets = cost_target(cost, done, q[:, 2], q[:, 3], gamma=0.9, aggregation=aggregation)
-        penalised = penalised_target(
-            reward, cost, done, q[:, 0], q[:, 1], next_log_prob,
-            gamma=0.9, alpha=alpha[:, None], lam=lam[:, None],
-        )  # fmt: skip
-        losses = lagrangian_actor_loss(
-            log_prob, q[:, 0], q[:, 1], q[:, 2], q[:, 3],
-            alpha=alpha[:, None], lam=lam, aggregation=aggregation,
-        )  # fmt: skip
-        assert targets.shape == penalised.shape == (members, batch) and losses.shape == (members,)
-        for k in range(members):
-            assert torch.equal(
-                targets[k], cost_target(cost[k], done[k], q[k, 2], q[k, 3], gamma=0.9,
-                                        aggregation=aggregation),
-            )  # fmt: skip
-            assert torch.equal(
-                penalised[k],
-                penalised_target(
-                    reward[k], cost[k], done[k], q[k, 0], q[k, 1], next_log_prob[k],
-                    gamma=0.9, alpha=alpha[k], lam=lam[k],
-                ),
-            )  # fmt: skip
-            expected = lagrangian_actor_loss(
-                log_prob[k], q[k, 0], q[k, 1], q[k, 2], q[k, 3],
-                alpha=alpha[k], lam=lam[k], aggregation=aggregation,
-            )  # fmt: skip
-            scale = float((alpha[k] * log_prob[k]).abs().max() + q[k].abs().max() * (1 + lam[k]))
-            assert abs(float(losses[k] - expected)) <= batch * EPS * scale
-
-
-# -- the learner's losses: gradient flow --------------------------------------------------------
-
-
-def test_actor_gradient_is_sac_plus_lam_times_the_cost_value():
-    learner = _learner(_config(), (0,))
-    batch = _member_batch((0,))
-    noise = _noise(1, 32)
-    alpha = torch.tensor([0.2])
-
-    def actor_gradients(compute):
-        learner.actor.zero_grad(set_to_none=True)
-        with frozen_parameters(learner.critic):
-            compute().sum().backward()
-        return torch.cat([parameter.grad.flatten() for parameter in learner.actor.parameters()])
-
-    def sac_part():
-        action, log_prob = learner.actor.sample_with_noise(batch.obs, noise)
-        q = learner.critic(batch.obs, action)  # (1, 4, B)
-        return actor_loss(log_prob, torch.minimum(q[:, 0], q[:, 1]), alpha[:, None])
-
-    def cost_part():  # by hand: E[max_i Q_c^i(s, a~)]
-        action, _ = learner.actor.sample_with_noise(batch.obs, noise)
-        q = learner.critic(batch.obs, action)
-        return torch.maximum(q[:, 2], q[:, 3]).mean(dim=-1)
-
-    sac_gradient = actor_gradients(sac_part)
-    cost_gradient = actor_gradients(cost_part)
-    assert cost_gradient.abs().sum() > 0
-    for lam in (0.0, 0.37, 1.5):
-        gradient = actor_gradients(
-            lambda lam=lam: learner.actor_losses(batch.obs, noise, alpha, torch.tensor([lam]))[0]
-        )
-        # The two parts are summed per sample before the backward sums over the batch:
-        # rounding within a few ulps of the batch's summed magnitude.
-        scale = float((sac_gradient.abs() + lam * cost_gradient.abs()).max())
-        torch.testing.assert_close(
-            gradient, sac_gradient + lam * cost_gradient, rtol=0, atol=2 * 32 * EPS * scale
-        )
-
-
-def test_each_critic_loss_reaches_only_its_own_heads():
-    members, heads = 2, 4
-    learner = _learner(_config(), (0, 1))
-    losses = learner.critic_losses(
-        _member_batch((0, 1)),
-        _noise(members, 32),
-        torch.tensor([0.2, 0.5]),
-        torch.tensor([1.0, 0.3]),
-    )
-    parameters = list(
-        learner.critic.parameters()
-    )  # each (K * H, ...): member k's head h at k H + h
-
-    def head_gradients(loss):
-        for parameter in [*parameters, *learner.actor.parameters()]:
-            parameter.grad = None
-        loss.sum().backward(retain_graph=True)
-        assert all(parameter.grad is None for parameter in learner.actor.parameters())
-        return [parameter.grad.view(members, heads, -1) for parameter in parameters]
-
-    for loss, own in ((losses.reward, slice(0, 2)), (losses.cost, slice(2, 4))):
-        other = slice(2, 4) if own.start == 0 else slice(0, 2)
-        for grad in head_gradients(loss):
-            assert (grad[:, own].abs().sum(dim=-1) > 0).all()
-            assert torch.count_nonzero(grad[:, other]) == 0
-    assert all(not parameter.requires_grad for parameter in learner.critic_target.parameters())
-
-
-def test_the_separate_form_reward_critic_ignores_lam_and_the_single_form_uses_it():
-    batch, noise, alpha = _member_batch((0,)), _noise(1, 32), torch.tensor([0.2])
-    for critic, lam_matters in ((SEPARATE, False), (SINGLE, True)):
-        learner = _learner(_config(critic=critic), (0,))
-        losses = {
-            lam: learner.critic_losses(batch, noise, alpha, torch.tensor([lam]))
-            for lam in (0.0, 1.5)
-        }
-        assert torch.equal(losses[0.0].reward, losses[1.5].reward) is not lam_matters
-        if critic == SEPARATE:
-            assert torch.equal(losses[0.0].cost, losses[1.5].cost)
-        else:
-            assert losses[0.0].cost is None and learner.critic.heads == 2
 
 
 # -- the Lagrange multiplier (4.3g) -------------------------------------------------------------
@@ -606,7 +297,7 @@ def test_a_member_does_not_depend_on_the_other_members_seeds_or_on_k(critic):
         assert results[0].episodes == reference.episodes
         assert results[0].diagnostics == reference.diagnostics
         assert agent.lam(0) == alone.lam(0)
-        _assert_states_equal(agent.policy(0).state_dict(), alone.policy(0).state_dict())
+        assert_states_equal(agent.policy(0).state_dict(), alone.policy(0).state_dict())
         assert all(result.episodes != reference.episodes for result in results[1:])
 
 
@@ -614,12 +305,12 @@ def test_a_member_does_not_depend_on_the_other_members_seeds_or_on_k(critic):
 def test_no_gradient_crosses_members(critic):
     """Member 1's batch and multiplier changed: after two steps, members 0 and 2 (weights,
     targets, optimiser moments, alpha, diagnostics) are bit-equal, member 1 is not."""
-    config = _config(critic=critic)
+    config = sac_lag_config(critic=critic)
     seeds = (1, 2, 3)
     results = []
     for batch_seeds, lam in (((1, 2, 3), [0.1, 0.2, 0.3]), ((1, 9, 3), [0.1, 1.2, 0.3])):
-        learner = _learner(config, seeds)
-        batch = _member_batch(batch_seeds)
+        learner = make_learner(config, seeds)
+        batch = member_batch(batch_seeds)
         for _ in range(2):
             diagnostics = learner.gradient_step(batch, torch.tensor(lam))
         tensors = [
@@ -657,7 +348,7 @@ def test_runs_are_deterministic_and_leave_the_global_torch_rng_alone():
     assert all(any(result.diagnostics) for result in first)
     assert [r.episodes for r in first] == [r.episodes for r in second]
     assert [r.diagnostics for r in first] == [r.diagnostics for r in second]
-    _assert_states_equal(first_agent.state_dict(), second_agent.state_dict())
+    assert_states_equal(first_agent.state_dict(), second_agent.state_dict())
 
 
 @pytest.mark.parametrize("critic", FORMS)
@@ -685,7 +376,7 @@ def test_state_dict_round_trip_continues_identically(critic):
     assert [r.episodes for r in continued] == [r.episodes for r in resumed]
     assert [r.diagnostics for r in continued] == [r.diagnostics for r in resumed]
     assert all(any(r.diagnostics) for r in continued)
-    _assert_states_equal(original.state_dict(), restored.state_dict())
+    assert_states_equal(original.state_dict(), restored.state_dict())
     heads = original.state_dict()["critic"]["network.layers.0.weight"].shape[0] // 2
     assert heads == (4 if critic == SEPARATE else 2)
 
@@ -696,21 +387,11 @@ def test_a_finished_members_policy_is_its_final_actor_and_stays_frozen():
     zeros)."""
     agent = _agent(ChainEnv(), seeds=(0, 1), warmup_steps=32, batch_size=16)
     zero = np.zeros(1, np.float32)
-    transitions = iter(_transitions(400))
-
-    def steps(count: int, active: list[int]) -> None:
-        for _ in range(count):
-            obs = np.zeros((2, 1), np.float32)
-            actions = agent.act(obs, active)
-            for k in active:
-                transition = next(transitions)
-                agent.observe(k, dataclasses.replace(transition, action=actions[k]), [])
-            agent.update(active)
-
-    steps(60, [0, 1])
+    loop = Lockstep.of(agent, ChainEnv, (0, 1), episodes=1000)  # no member ends its budget
+    loop.run(max_steps=60)
     obs = np.random.default_rng(0).uniform(-1, 1, (8, 1)).astype(np.float32)
     at_finish = DeterministicActorPolicy(agent.learner.actor.member_actor(0), agent.action_scale)
-    agent.finish(0)
+    loop.finish(0)
     with pytest.raises(SuiteError, match="has not finished"):
         agent.policy(1)
     policy = agent.policy(0)
@@ -718,7 +399,7 @@ def test_a_finished_members_policy_is_its_final_actor_and_stays_frozen():
     for row, action in zip(obs, before):
         np.testing.assert_array_equal(action, at_finish.act(row, deterministic=True))
     member_1_before = agent.learner.actor.member_actor(1).state_dict()
-    steps(60, [1])  # member 1 learns on; member 0's slot computes on zeros
+    loop.run(max_steps=60)  # member 1 learns on; member 0's slot computes on zeros
     member_1_after = agent.learner.actor.member_actor(1).state_dict()
     assert any(not torch.equal(member_1_before[n], member_1_after[n]) for n in member_1_after)
     for row, action in zip(obs, before):
@@ -745,7 +426,7 @@ def test_update_is_empty_before_warmup():
 
 def test_refusals():
     env = ChainEnv()
-    config = _config()
+    config = sac_lag_config()
     with pytest.raises(SuiteError, match="Box observation space"):
         SACLagrangian(
             observation_space=gym.spaces.Discrete(3),
@@ -837,3 +518,4 @@ def test_config_defaults_are_the_spec():
 def test_config_validation(overrides, message):
     with pytest.raises(ConfigError, match=message):
         build_config(SACLagrangianConfig, overrides)
+

@@ -26,6 +26,7 @@ from suite.runner import Job, execute
 from suite.seeding import run_seeds
 from suite.types import TaskSpec
 from tasks import NAV2D
+from tests.lockstep import outcome
 from tests.tiny import TINY
 
 ENV_ID = "SuiteTestRandomLength-v0"
@@ -122,7 +123,7 @@ def test_members_meet_the_layouts_and_records_of_their_seeds_run(monkeypatch):
 
     for job, mine, theirs in zip(jobs, batched, unbatched):
         assert mine.job == job
-        assert _as_tuple(mine) == _as_tuple(theirs) and len(mine.episodes) == 2
+        assert outcome(mine) == outcome(theirs) and len(mine.episodes) == 2
         assert all(mine.diagnostics) and len(mine.evals) == 2  # learning in both episodes
         assert (mine.execution, theirs.execution) == ("seed-batch of 3", "single")
     # Members differ from each other (the comparison is not between copies).
@@ -151,7 +152,7 @@ def test_members_finishing_at_different_steps_equal_their_seeds_runs():
     for job, mine in zip(jobs, batched):
         theirs = execute(job)
         assert sum(1 for diagnostics in theirs.diagnostics if diagnostics) >= 10
-        assert _as_tuple(mine) == _as_tuple(theirs)
+        assert outcome(mine) == outcome(theirs)
 
 
 def test_several_gradient_steps_and_a_wider_action_box():
@@ -162,20 +163,16 @@ def test_several_gradient_steps_and_a_wider_action_box():
     pair = train_seed_batched(jobs)
     alone = execute(jobs[0])
     assert sum(1 for diagnostics in alone.diagnostics if diagnostics) >= 10
-    assert _as_tuple(pair[0]) == _as_tuple(alone)
+    assert outcome(pair[0]) == outcome(alone)
 
 
 # -- determinism and independence ------------------------------------------------------
 
 
-def _as_tuple(result):
-    return result.episodes, result.diagnostics, result.evals, result.env_steps
-
-
 def test_a_batched_run_is_deterministic():
     jobs = _jobs("random-length-test", (3, 4))
     first, second = train_seed_batched(jobs), train_seed_batched(jobs)
-    assert [_as_tuple(result) for result in first] == [_as_tuple(result) for result in second]
+    assert [outcome(result) for result in first] == [outcome(result) for result in second]
     assert all(any(result.diagnostics) for result in first)
 
 
@@ -187,7 +184,7 @@ def test_a_member_is_unchanged_bit_for_bit_by_the_other_members_data():
     with_two = train_seed_batched(_jobs("random-length-test", (0, 2)))
     assert with_one[1].episodes != with_two[1].episodes
     assert with_one[1].env_steps != with_two[1].env_steps  # a finish at another step
-    assert _as_tuple(with_one[0]) == _as_tuple(with_two[0])
+    assert outcome(with_one[0]) == outcome(with_two[0])
     assert any(with_one[0].diagnostics)
 
 
@@ -263,6 +260,6 @@ def test_every_batched_algorithm_gives_a_seed_the_same_run_in_any_batch(algorith
     alone = execute(Job("random-length-test", algorithm, 1, overrides=TINY[algorithm]))
     pair, four = batch((1, 0)), batch((2, 3, 0, 1))
     assert len({result.env_steps for result in four}) > 1
-    assert _as_tuple(alone) == _as_tuple(pair[0]) == _as_tuple(four[3])
-    assert _as_tuple(pair[1]) == _as_tuple(four[2])
+    assert outcome(alone) == outcome(pair[0]) == outcome(four[3])
+    assert outcome(pair[1]) == outcome(four[2])
     assert sum(1 for diagnostics in alone.diagnostics if diagnostics) >= 10

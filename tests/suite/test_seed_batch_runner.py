@@ -21,6 +21,7 @@ from suite.progress import RunProgress
 from suite.registry import TASKS, register_task
 from suite.runner import Job, RunOptions, resolve
 from suite.store import ResultsStore
+from tests.lockstep import outcome
 from tests.tiny import TINY
 
 
@@ -50,10 +51,6 @@ def _jobs(seeds, task="random-length-test", algorithm="sac", episodes=None):
     return [
         Job(task, algorithm, seed, episodes=episodes, overrides=TINY[algorithm]) for seed in seeds
     ]
-
-
-def _outcome(result):
-    return result.episodes, result.diagnostics, result.evals, result.env_steps
 
 
 # -- planning ------------------------------------------------------------------------
@@ -163,7 +160,7 @@ def test_an_interrupted_batch_resumes_to_the_uninterrupted_result(tmp_path):
     assert sum(saved) >= 12 and all(0 < done < 10 for done in saved)  # mid-run for each
 
     resumed = train_seed_batched(jobs, None, options)
-    assert [_outcome(result) for result in resumed] == [_outcome(r) for r in uninterrupted]
+    assert [outcome(result) for result in resumed] == [outcome(r) for r in uninterrupted]
     assert all(any(result.diagnostics) for result in resumed)
 
 
@@ -176,7 +173,7 @@ def test_every_batched_algorithm_resumes_exactly(tmp_path, algorithm):
         train_seed_batched(jobs, _raise_after(11), options)
     assert CheckpointDir(tmp_path).load_batch([resolve(job).key for job in jobs], "test")
     resumed = train_seed_batched(jobs, None, options)
-    assert [_outcome(result) for result in resumed] == [_outcome(r) for r in uninterrupted]
+    assert [outcome(result) for result in resumed] == [outcome(r) for r in uninterrupted]
     assert all(any(result.diagnostics) for result in resumed)
 
 
