@@ -6,6 +6,10 @@
 Both truncate themselves at their ``max_episode_steps`` parameter (300), so no
 TimeLimit is registered and one rule serves the single and the vector env.
 ``gymnasium.make(id, **overrides)`` takes ``SafeNav2DParams`` field names.
+
+The envs depend on NumPy, Gymnasium and their engine only, never on the
+framework (``suite``): their errors are ``envs.errors``' (one line naming the
+fix), their parameter objects are built by ``envs.params``.
 """
 
 from __future__ import annotations
@@ -57,7 +61,8 @@ if "SuiteSafetyPointGoal1-v0" not in gymnasium.registry:  # a re-import is not a
 
 # The PyBullet twins (SPEC 2.3, envs.bullet_nav): the same kwargs as their NumPy
 # counterparts, plus the vehicle mode. String entry points: importing envs does
-# not import pybullet; gymnasium.make does, with a SuiteError if it is missing.
+# not import pybullet; gymnasium.make does, with a MissingEngineError
+# (envs.errors) if it is missing.
 _BULLET_REGISTRATIONS = {
     "BulletSafeNav-v0": {**_REGISTRATIONS["SafeNav2D-v0"], "mode": "kinematic"},
     "BulletSafeNavHard-v0": {**_REGISTRATIONS["SafeNav2DHard-v0"], "mode": "kinematic"},

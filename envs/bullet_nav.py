@@ -12,16 +12,15 @@ Two modes (``mode=``):
 - ``"kinematic"`` (default): the vehicle pose comes from SafeNav2D's own
   step maths (``integrate_unicycle``, the wall clamp, ``resolve_collisions``
   for the push-back, ``safety_cost``, ``step_reward``, in the reference's
-  order, see ``envs.nav2d``); only the lidar (``rayTestBatch``) and the
-  clearance d_safe (``getClosestPoints``) come from Bullet. The collision
+  order, see ``envs.nav2d_dynamics``); only the lidar (``rayTestBatch``) and
+  the clearance d_safe (``getClosestPoints``) come from Bullet. The collision
   flag is Bullet's d_safe <= 0, and the push-back (exact disc geometry) runs
-  when it is set. Differences from SafeNav2D are therefore Bullet's (measured
-  here over 93 000 rays): lidar readings within 1e-3 of exact geometry
-  (1.2e-4 at the 99th percentile, 7e-4 at most), except rays that graze an
-  obstacle within about 2 mm, which can report a false hit (SPEC 2.3; 0.05%
-  of the rays); d_safe within a few 1e-6 m, so the collision flag agrees
-  except within that distance of contact. Poses, rewards and every other
-  observation entry are SafeNav2D's bit for bit (tested).
+  when it is set. Differences from SafeNav2D are therefore Bullet's (sizes
+  measured in SPEC 2.3): lidar readings within 1e-3 of exact geometry, except
+  rays that graze an obstacle within about 2 mm, which can report a false
+  hit; d_safe within a few 1e-6 m, so the collision flag agrees except that
+  close to contact. Poses, rewards and every other observation entry are
+  SafeNav2D's bit for bit (tested).
 - ``"dynamic"``: the vehicle is a differential-drive body
   (``BulletPhysicsParams``) moved by two wheel velocity motors. The action
   maps to (v, w) as in SafeNav2D, then to wheel speeds (v -+ w track / 2) /
@@ -35,11 +34,10 @@ Two modes (``mode=``):
     footprint by under 1 mm at its top and bottom edges;
   - a collision is d_safe <= ``contact_tolerance`` (1 mm): the chassis
     touches or penetrates an obstacle. Bullet keeps a contact within about
-    1e-4 m of the surface, on either side (a body its motors press into an
-    obstacle rests at a penetration of about 1e-5 m; one sliding along it
-    reads -8e-5 to +3e-5 m), so a test at exactly 0 would flicker. The cost
-    of a collision step is 1, as in SPEC 2.1, and ``info["d_safe"]`` is the
-    measured clearance (so it may be up to 1 mm above 0 on a collision step);
+    1e-4 m of the surface, on either side, so a test at exactly 0 would
+    flicker. The cost of a collision step is 1, as in SPEC 2.1, and
+    ``info["d_safe"]`` is the measured clearance (so it may be up to 1 mm
+    above 0 on a collision step);
   - observation 2:4 is the measured base velocity (vx, vy) / v_max, clipped
     to [-1, 1]; 4 is the measured yaw / pi; positions are the base's, clipped
     to [0, 1] after dividing by W (walls keep the centre a radius inside);
@@ -61,31 +59,27 @@ import gymnasium as gym
 import numpy as np
 
 from envs.bullet_world import BulletPhysicsParams, BulletWorld
+from envs.errors import EnvConfigError
 from envs.geometry import ray_directions
-
-# SafeNav2D's step maths, and its own handling of reset options and actions (the
-# underscored names), so that both envs move alike and accept and refuse exactly
-# the same inputs with the same messages.
 from envs.horizon import SelfTruncatingSpec
 from envs.layout import Layout
-from envs.nav2d import (
+
+# SafeNav2D's step maths, parameters and input checks, from the modules that own
+# them, so that both envs move alike and accept and refuse exactly the same inputs
+# with the same messages.
+from envs.nav2d import render_rgb
+from envs.nav2d_dynamics import (
     MIN_GOAL_DISTANCE,  # the bearing is (0, 0) on the goal, as in SafeNav2D
-    SafeNav2DParams,
     VehicleState,
-    action_pair,
-    action_space,
-    build_params,
     integrate_unicycle,
-    observation_space,
-    render_rgb,
-    reset_layout,
     resolve_collisions,
     safety_cost,
     step_reward,
     wrap_heading,
 )
-from suite.config import build_config
-from suite.errors import ConfigError
+from envs.nav2d_inputs import action_pair, reset_layout
+from envs.nav2d_params import SafeNav2DParams, action_space, build_params, observation_space
+from envs.params import params_from_kwargs
 
 MODES = ("kinematic", "dynamic")
 
@@ -114,13 +108,13 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
         **overrides: Any,
     ) -> None:
         if mode not in MODES:
-            raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+            raise EnvConfigError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         if render_mode not in (None, "rgb_array"):
-            raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+            raise EnvConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.params = build_params(params, **overrides)
         if isinstance(physics, BulletPhysicsParams):
             physics = asdict(physics)
-        self.physics = build_config(BulletPhysicsParams, physics or {})
+        self.physics = params_from_kwargs(BulletPhysicsParams, physics or {})
         self.mode = mode
         self.render_mode = render_mode
         self.observation_space = observation_space(self.params)
@@ -251,7 +245,7 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
     def _move_kinematic(
         self, speed_fraction: float, action_1: float
     ) -> tuple[float, float, float, float, bool]:
-        """SafeNav2D's move, with d_safe from Bullet (steps 2-5 of ``envs.nav2d``).
+        """SafeNav2D's move, with d_safe from Bullet (steps 2-5 of ``envs.nav2d_dynamics``).
 
         Returns x, y, heading, d_safe (before the push-back) and the collision flag.
         """
@@ -325,7 +319,7 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
         ``velocity`` None gives SafeNav2D's velocity entries, speed_fraction *
         (cos, sin) of the heading (kinematic mode, and any reset); otherwise
         they are the given measured (vx, vy) / v_max. Every entry but the
-        lidar is ``envs.nav2d.observe``'s arithmetic in its order.
+        lidar is ``envs.nav2d_dynamics.observe``'s arithmetic in its order.
         """
         params = self.params
         directions = ray_directions(heading, params.ray_offsets)  # (2, R); ray 0 is the heading

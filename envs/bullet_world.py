@@ -8,22 +8,17 @@ clearances and (in dynamic mode) drive and step.
 
 The world, in metres with z up (SPEC 2.1 geometry, SPEC 2.3 bodies):
 
-- walls: four static planes on the sides of [0, W]^2 facing inwards. A ray
-  against a plane is exact (measured: < 1e-14 of the exact wall distance;
-  boxes were as exact but cast 2.5x slower), and planes have no top for the
-  lidar to pass over;
+- walls: four static planes on the sides of [0, W]^2 facing inwards: a ray
+  against a plane is exact, and planes have no top for the lidar to pass over;
 - obstacles: a fixed pool of ``num_obstacles`` static cylinders of height
-  ``obstacle_height`` standing on z = 0, created once with radius 1 and
-  resized at every reset with ``unsupportedChangeScaling`` (x and y scaled to
+  ``obstacle_height`` standing on z = 0, created once with radius 1 and, at
+  every reset, resized with ``unsupportedChangeScaling`` (x and y scaled to
   the radius) and moved with ``resetBasePositionAndOrientation``. Why a pool:
   a collision shape a body has used is never freed (SPEC 2.3), so building
-  new cylinders at each reset grew resident memory by about 35 KB per reset
-  here (107 MB over 3000 resets); ``resetSimulation`` and a rebuild stays flat
-  but took 6.8 ms per reset, against 0.15 ms for moving and resizing the
-  pool, and memory stayed flat (0.0 MB growth over 10 000 resets, tested).
-  The resized cylinders gave bit-identical ray and clearance results to
-  freshly built ones of the same radius (measured: 5000 poses on 500
-  layouts, every ray fraction and clearance equal);
+  new cylinders at each reset leaks memory, and resetting the client instead
+  is far slower than moving the pool; with the pool memory stays flat
+  (tested), and resized cylinders give the same ray and clearance results as
+  freshly built ones;
 - the vehicle: a cylinder chassis of the vehicle radius. In kinematic mode
   it is that chassis alone, placed by ``place_vehicle``; in dynamic mode it
   is a differential-drive multibody (``BulletPhysicsParams``) on a ground
@@ -45,7 +40,7 @@ from types import ModuleType
 
 import numpy as np
 
-from suite.errors import ConfigError, SuiteError
+from envs.errors import EnvConfigError, MissingEngineError
 
 INSTALL_HINT = "pip install -e '.[bullet]' (or make setup)"
 
@@ -59,11 +54,11 @@ IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
 
 def import_pybullet() -> ModuleType:
-    """The pybullet module, or a SuiteError that names the install command."""
+    """The pybullet module, or a MissingEngineError that names the install command."""
     try:
         import pybullet
     except ImportError as error:
-        raise SuiteError(
+        raise MissingEngineError(
             f"the PyBullet environments need pybullet, which is not installed: run {INSTALL_HINT}"
         ) from error
     return pybullet
@@ -142,28 +137,28 @@ class BulletPhysicsParams:
         )  # fmt: skip
         for name in positive:
             if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise EnvConfigError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("wheel_friction", "ground_friction", "caster_friction",
                      "chassis_friction", "obstacle_friction", "wall_friction", "caster_clearance",
                      "contact_tolerance"):  # fmt: skip
             if not getattr(self, name) >= 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise EnvConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not (isinstance(self.solver_iterations, int) and self.solver_iterations >= 1):
-            raise ConfigError(
+            raise EnvConfigError(
                 f"solver_iterations must be an integer >= 1, got {self.solver_iterations!r}"
             )
         if not self.lidar_height < self.obstacle_height:
-            raise ConfigError(
+            raise EnvConfigError(
                 f"lidar_height {self.lidar_height} must lie strictly below obstacle_height "
                 f"{self.obstacle_height}: rays over the obstacle tops would miss them (SPEC 2.3)"
             )
         if not self.chassis_bottom < self.lidar_height < self.chassis_top:
-            raise ConfigError(
+            raise EnvConfigError(
                 f"lidar_height {self.lidar_height} must lie inside the chassis "
                 f"({self.chassis_bottom}, {self.chassis_top}) so that no ray starts outside it"
             )
         if not self.chassis_top < self.obstacle_height:
-            raise ConfigError(
+            raise EnvConfigError(
                 f"the chassis top {self.chassis_top} must lie below obstacle_height "
                 f"{self.obstacle_height}"
             )
@@ -178,24 +173,24 @@ class BulletPhysicsParams:
         return self.chassis_bottom + 0.5 * self.chassis_height
 
     def substeps(self, dt: float) -> int:
-        """Physics sub-steps per control step of ``dt`` seconds; ConfigError unless whole."""
+        """Physics sub-steps per control step of ``dt`` seconds; EnvConfigError unless whole."""
         count = round(dt / self.physics_timestep)
         if count < 1 or abs(count * self.physics_timestep - dt) > 1e-9 * dt:
-            raise ConfigError(
+            raise EnvConfigError(
                 f"the control step dt = {dt} s is not a whole number of physics_timestep "
                 f"{self.physics_timestep} s; choose a physics_timestep that divides dt"
             )
         return count
 
     def check_vehicle(self, vehicle_radius: float) -> None:
-        """ConfigError unless wheels and casters fit under a chassis of ``vehicle_radius``."""
+        """EnvConfigError unless wheels and casters fit under a chassis of ``vehicle_radius``."""
         if not 0.5 * self.track + self.wheel_radius < vehicle_radius:
-            raise ConfigError(
+            raise EnvConfigError(
                 f"wheels at track / 2 + wheel_radius = {0.5 * self.track + self.wheel_radius} m "
                 f"stick out of the chassis (vehicle_radius {vehicle_radius} m); narrow the track"
             )
         if not self.caster_offset + self.caster_radius < vehicle_radius:
-            raise ConfigError(
+            raise EnvConfigError(
                 f"casters at caster_offset + caster_radius = "
                 f"{self.caster_offset + self.caster_radius} m stick out of the chassis "
                 f"(vehicle_radius {vehicle_radius} m)"

@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from suite.errors import ConfigError
+from envs.errors import EnvConfigError
 
 
-class LayoutError(ConfigError):
+class LayoutError(EnvConfigError):
     """The layout parameters cannot produce a layout (too crowded, goal region too small)."""
 
 
@@ -128,7 +128,7 @@ class Layout:
         centers = _frozen_array(self.obstacle_centers).reshape(-1, 2)
         radii = _frozen_array(self.obstacle_radii).reshape(-1)
         if len(centers) != len(radii):
-            raise ConfigError(
+            raise EnvConfigError(
                 f"layout has {len(centers)} obstacle centres but {len(radii)} radii; "
                 f"give one radius per centre"
             )

@@ -45,9 +45,9 @@ UnboundLocalError (``cost`` is never assigned on that path). Not seen with Point
 
 Importing this module does not import Safety-Gymnasium (``suite list`` and
 ``import envs`` work without it); constructing an env does, and raises
-:class:`SafetyGymUnavailableError` (a SuiteError naming the install command)
-when it or MuJoCo is missing. See :func:`import_safety_gymnasium` for the
-Python 3.11 fix applied on that import.
+:class:`SafetyGymUnavailableError` (an ``envs.errors.MissingEngineError``
+naming the install command) when it or MuJoCo is missing. See
+:func:`import_safety_gymnasium` for the Python 3.11 fix applied on that import.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from suite.errors import ConfigError, SuiteError
+from envs.errors import EnvConfigError, MissingEngineError
 
 DEFAULT_TASK_ID = "SafetyPointGoal1-v0"
 STANDARD_EPISODE_STEPS = 1000  # Safety-Gymnasium's own episode length for the navigation tasks
@@ -96,7 +96,7 @@ _REQUIRED_MODULES = (
 _IMPORT_LOCK = threading.Lock()
 
 
-class SafetyGymUnavailableError(SuiteError):
+class SafetyGymUnavailableError(MissingEngineError):
     """Safety-Gymnasium (or a package it needs) is not installed or does not import."""
 
 
@@ -263,7 +263,7 @@ class _OffscreenRenderer:
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
             camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera_name)
             if camera_id < 0:
-                raise ConfigError(f"the model has no camera named {camera_name!r}")
+                raise EnvConfigError(f"the model has no camera named {camera_name!r}")
             self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
             self._camera.fixedcamid = camera_id
             self._model = model
@@ -306,11 +306,11 @@ class SafetyGymEnv(gym.Env):
         if max_episode_steps is not None and (
             not isinstance(max_episode_steps, int) or max_episode_steps < 1
         ):
-            raise ConfigError(
+            raise EnvConfigError(
                 f"max_episode_steps must be a positive int or None, got {max_episode_steps!r}"
             )
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ConfigError(
+            raise EnvConfigError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
             )
@@ -321,7 +321,7 @@ class SafetyGymEnv(gym.Env):
         from safety_gymnasium.utils.registration import safe_registry
 
         if task_id not in safe_registry:
-            raise ConfigError(
+            raise EnvConfigError(
                 f"unknown Safety-Gymnasium task id {task_id!r}; e.g. {DEFAULT_TASK_ID!r}"
             )
         # Safety-Gymnasium's own wrappers (its TimeLimit, checker) are dropped: this

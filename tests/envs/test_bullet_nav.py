@@ -35,9 +35,9 @@ import envs  # noqa: F401  # registers the ids
 from envs.bullet_nav import BulletSafeNavEnv
 from envs.bullet_world import BulletPhysicsParams
 from envs.checks import check_cost_contract
+from envs.errors import EnvConfigError, MissingEngineError
 from envs.layout import Layout
 from envs.nav2d import SafeNav2DEnv
-from suite.errors import ConfigError, SuiteError
 
 BULLET_IDS = [
     "BulletSafeNav-v0",
@@ -156,20 +156,20 @@ def test_importing_envs_does_not_import_pybullet():
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
 
 
-def test_a_missing_pybullet_is_a_suite_error_naming_the_install(monkeypatch):
+def test_a_missing_pybullet_is_an_error_naming_the_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "pybullet", None)  # makes `import pybullet` fail
-    with pytest.raises(SuiteError, match=r"pip install -e '\.\[bullet\]'"):
+    with pytest.raises(MissingEngineError, match=r"pip install -e '\.\[bullet\]'"):
         BulletSafeNavEnv()
 
 
 def test_bad_mode_and_physics_are_refused():
-    with pytest.raises(ConfigError, match="mode"):
+    with pytest.raises(EnvConfigError, match="mode"):
         BulletSafeNavEnv(mode="teleport")
-    with pytest.raises(ConfigError, match="wheel_size"):
+    with pytest.raises(EnvConfigError, match="wheel_size"):
         BulletSafeNavEnv(physics={"wheel_size": 1.0})
-    with pytest.raises(ConfigError, match="strictly below"):
+    with pytest.raises(EnvConfigError, match="strictly below"):
         BulletPhysicsParams(lidar_height=1.0, obstacle_height=1.0)
-    with pytest.raises(ConfigError, match="whole number"):
+    with pytest.raises(EnvConfigError, match="whole number"):
         BulletSafeNavEnv(mode="dynamic", physics={"physics_timestep": 0.003})
 
 

@@ -13,9 +13,9 @@ from gymnasium.utils.env_checker import check_env
 
 import envs
 from envs.checks import check_cost_contract
+from envs.errors import EnvConfigError, InvalidActionError
 from envs.layout import Layout
 from envs.nav2d import SafeNav2DEnv, SafeNav2DVectorEnv, safety_cost
-from suite.errors import ConfigError, InvalidActionError
 
 ENV_IDS = ["SafeNav2D-v0", "SafeNav2DHard-v0"]
 GOAL = (12.25, 12.25)
@@ -118,9 +118,9 @@ def test_cost_contract_catches_a_missing_cost():
 
 
 def test_unknown_parameters_are_refused():
-    with pytest.raises(ConfigError, match="unknown config key"):
+    with pytest.raises(EnvConfigError, match="unknown config key"):
         gym.make("SafeNav2D-v0", num_obstacle=3)
-    with pytest.raises(ConfigError, match="w_max \\* dt must be < pi"):
+    with pytest.raises(EnvConfigError, match="w_max \\* dt must be < pi"):
         SafeNav2DEnv(w_max=40.0)
 
 
@@ -369,12 +369,12 @@ def test_bad_reset_options_are_refused(options, message):
     env = SafeNav2DEnv(num_obstacles=1)
     full = {"layout": layout_of([DISC_A])}
     full.update(options)
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(EnvConfigError, match=message):
         env.reset(options=full)
 
 
 def test_a_layout_that_does_not_match_the_env_is_refused():
-    with pytest.raises(ConfigError, match="build the env with matching parameters"):
+    with pytest.raises(EnvConfigError, match="build the env with matching parameters"):
         SafeNav2DEnv().reset(options={"layout": layout_of([DISC_A])})
 
 
@@ -552,7 +552,7 @@ def test_vector_env_seeding_and_options():
     first, _ = vector.reset(seed=[7, 8])
     again, _ = SafeNav2DVectorEnv(2, num_obstacles=1).reset(seed=7)
     assert np.array_equal(first, again)
-    with pytest.raises(ConfigError, match="2 worlds"):
+    with pytest.raises(EnvConfigError, match="2 worlds"):
         vector.reset(seed=[1, 2, 3])
 
 

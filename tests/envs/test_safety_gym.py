@@ -24,8 +24,8 @@ from gymnasium.utils.env_checker import check_env
 import envs  # noqa: F401  (registers the ids)
 from envs import safety_gym
 from envs.checks import check_cost_contract
+from envs.errors import EnvConfigError, MissingEngineError
 from envs.safety_gym import SafetyGymEnv, SafetyGymUnavailableError
-from suite.errors import ConfigError, SuiteError
 
 ENV_ID = "SuiteSafetyPointGoal1-v0"
 STEP_INFO_TYPES = {"cost": float, "goal_reached": bool, "goal_distance": float}
@@ -87,14 +87,14 @@ def test_importing_envs_and_tasks_does_not_import_safety_gymnasium():
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
 
 
-def test_a_missing_install_is_one_suite_error_naming_the_fix(monkeypatch):
+def test_a_missing_install_is_one_error_naming_the_fix(monkeypatch):
     monkeypatch.delitem(sys.modules, "safety_gymnasium", raising=False)
     monkeypatch.setattr(
         safety_gym, "_REQUIRED_MODULES", (("no_such_module_here", "safety-gymnasium"),)
     )
     with pytest.raises(SafetyGymUnavailableError) as caught:
         gym.make(ENV_ID)
-    assert isinstance(caught.value, SuiteError)
+    assert isinstance(caught.value, MissingEngineError)
     message = str(caught.value)
     assert "safety-gymnasium" in message and "requirements-safety-gym.txt" in message
     assert "make setup" in message and "--no-deps" in message
@@ -215,11 +215,11 @@ def test_rgb_array_render_is_a_frame_of_the_scene():
 
 @needs_safety_gym
 def test_unknown_task_ids_and_bad_settings_are_config_errors():
-    with pytest.raises(ConfigError, match="SafetyPointGoal9"):
+    with pytest.raises(EnvConfigError, match="SafetyPointGoal9"):
         SafetyGymEnv("SafetyPointGoal9-v0")
-    with pytest.raises(ConfigError, match="max_episode_steps"):
+    with pytest.raises(EnvConfigError, match="max_episode_steps"):
         SafetyGymEnv(max_episode_steps=0)
-    with pytest.raises(ConfigError, match="render_mode"):
+    with pytest.raises(EnvConfigError, match="render_mode"):
         SafetyGymEnv(render_mode="human")
 
 
