@@ -15,7 +15,7 @@ setup: $(STAMP)
 # two-step recipe (its own stale pins skipped with --no-deps; requirements-safety-gym.txt).
 $(STAMP): pyproject.toml constraints.txt requirements-safety-gym.txt
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,bullet,ray]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,bullet,ray,render]'
 	$(BIN)/pip install --quiet -c constraints.txt -r requirements-safety-gym.txt
 	$(BIN)/pip install --quiet --no-deps gymnasium-robotics==1.2.2 safety-gymnasium==1.0.0
 	touch $(STAMP)

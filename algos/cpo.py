@@ -72,7 +72,7 @@ Choices [ours] where the paper and SPEC leave room:
   per-step mean, so c must be per step for c + b.x to be one quantity (the
   choice that matters: OmniSafe divides the episode-cost excess by the
   episode length, Ray et al. multiply the cost surrogate by it). The rate
-  is measured over all T steps of the rollout, the same steps L_c averages.
+  is that of the rollout's finished episodes against their budgets (4.5c).
 - the cap nu_max acts on the dual solution of cases 1 and 2 (there nu* =
   (lam c + r) / s blows up when s is small); a capped nu gives a step that
   may break the linearised constraint, which the line search then checks.
@@ -572,6 +572,15 @@ class CPO:
                 "minibatch_rng": numpy_rng_state(self._minibatch_rng),
             }
         )
+
+    def policy_state(self) -> dict[str, Any]:
+        """suite.types.PolicyState: the Gaussian policy (its mean network and log-std),
+        all that acting needs; no value network, optimiser, rollout or stream."""
+        return {"policy": copy.deepcopy(self.policy.state_dict())}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        """The saved policy in place (the collector acts through the same module)."""
+        self.policy.load_state_dict(state["policy"])
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a state from :meth:`state_dict` (same spaces and config)."""

@@ -363,6 +363,15 @@ class PPOLagrangian:
             }
         )
 
+    def policy_state(self) -> dict[str, Any]:
+        """suite.types.PolicyState: the Gaussian policy (its mean network and log-std),
+        all that acting needs; no value network, optimiser, rollout or stream."""
+        return {"policy": copy.deepcopy(self.policy.state_dict())}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        """The saved policy in place (the collector acts through the same module)."""
+        self.policy.load_state_dict(state["policy"])
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a state from :meth:`state_dict` (same spaces and config)."""
         self.policy.load_state_dict(state["policy"])

@@ -12,6 +12,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from suite.errors import SuiteError
 from suite.types import EpisodeRecord, TaskSpec, Transition
 
 
@@ -52,3 +53,12 @@ class RandomPolicy:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self._rng.bit_generator.state = state["rng"]
+
+    # suite.types.PolicyState: the deterministic action is the box's centre, which the
+    # action space gives; there is nothing to keep.
+    def policy_state(self) -> dict[str, Any]:
+        return {}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        if state:
+            raise SuiteError(f"the random policy keeps no policy state, got keys {sorted(state)}")

@@ -3,8 +3,10 @@
 Both write into ``out_dir``: ``leaderboard.md`` (linking the PNGs),
 ``leaderboard.csv``, ``runs.csv`` (one line per run: the per-seed values), the
 PNGs (learning curves and headline bar charts per task and budget, a Pareto
-figure of cost against reward per task, training diagnostics per row) and
-``index.html``, one self-contained page with all of it. Both read rows per
+figure of cost against reward per task, training diagnostics per row),
+``index.html``, one self-contained page with all of it, and ``records.db.xz``,
+the records of exactly the board's runs (``leaderboard.records``), from which
+:func:`rebuild_leaderboard` builds the same board again. Both read rows per
 (task, budget): only rows held to the same budget are compared (SPEC 4.7).
 
 The page links to the other boards of its layout (``leaderboard.boards``: the
@@ -32,6 +34,7 @@ from leaderboard.html import html_page
 from leaderboard.pareto import pareto_figures
 from leaderboard.plots import task_figures
 from leaderboard.protocol import format_seeds, select_protocol_runs
+from leaderboard.records import RECORDS_FILE, BoardSelection, open_records, write_records
 from leaderboard.render import csv_table, markdown_tables, runs_csv, task_sections
 from suite.errors import SuiteError
 from suite.registry import PROTOCOLS
@@ -48,6 +51,7 @@ class LeaderboardFiles:
     plots: list[Path]
     text: str  # the Markdown, also printed by the CLI
     html: Path  # index.html, the self-contained page
+    records: Path | None = None  # records.db.xz, the data the board was built from
 
 
 def build_leaderboard(
@@ -85,7 +89,11 @@ def build_leaderboard(
             if reference else "."
         ),
     ]
-    return _write(Path(out_dir), "Leaderboard", intro, rows, coverage=None, board_kind=ALL_RUNS)
+    selection = BoardSelection(
+        ALL_RUNS, tasks=None if tasks is None else tuple(tasks), cost_limit=cost_limit,
+        reference=reference,
+    )
+    return _write(Path(out_dir), "Leaderboard", intro, rows, coverage=None, selection=selection)
 
 
 def build_protocol_leaderboard(
@@ -124,8 +132,35 @@ def build_protocol_leaderboard(
         selection.rows,
         selection.coverage(),
         protocol.claims,
-        board_kind=PROTOCOL,
+        selection=BoardSelection(PROTOCOL, protocol=protocol.id, cost_limit=cost_limit),
     )
+
+
+def rebuild_leaderboard(
+    records: str | Path, out_dir: str | Path, protocol: ProtocolSpec | None = None
+) -> LeaderboardFiles:
+    """The board a records file (or a board folder holding one) was written for, built
+    again from it into ``out_dir``: the same files, byte for byte, where the code is the
+    same and ``out_dir``'s layout holds the same other boards (the page links to them).
+
+    ``protocol``: the spec of a protocol board whose protocol is not registered (one
+    made in a script or a test); by default it is looked up by the id in the records.
+    """
+    with open_records(records) as opened:
+        wanted = opened.selection
+        if wanted.kind == PROTOCOL:
+            if protocol is not None and protocol.id != wanted.protocol:
+                raise SuiteError(
+                    f"{opened.path} holds the records of protocol {wanted.protocol!r}, "
+                    f"not {protocol.id!r}"
+                )
+            return build_protocol_leaderboard(
+                opened.store, protocol or wanted.protocol, out_dir, wanted.cost_limit
+            )
+        return build_leaderboard(
+            opened.store, out_dir, None if wanted.tasks is None else list(wanted.tasks),
+            reference=wanted.reference, cost_limit=wanted.cost_limit,
+        )
 
 
 def _write(
@@ -136,7 +171,7 @@ def _write(
     coverage: str | None,
     claims: Sequence[Claim] = (),
     *,
-    board_kind: str,
+    selection: BoardSelection,
 ) -> LeaderboardFiles:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -163,9 +198,11 @@ def _write(
     markdown_path = out_dir / "leaderboard.md"
     csv_path = out_dir / "leaderboard.csv"
     (out_dir / "runs.csv").write_text(runs_csv(rows), encoding="utf-8")
+    records = write_records(out_dir / RECORDS_FILE, rows, selection)
     html_path = out_dir / "index.html"
     markdown_path.write_text(text, encoding="utf-8")
     csv_path.write_text(csv_table(rows, statistics), encoding="utf-8")
+    board_kind = selection.kind
     board = Board(out_dir, board_kind, title)
     boards = layout_boards(board)
     html_path.write_text(
@@ -182,7 +219,9 @@ def _write(
         encoding="utf-8",
     )
     refresh_navigation(board, boards)
-    return LeaderboardFiles(markdown_path, csv_path, task_plots + diagnostics, text, html_path)
+    return LeaderboardFiles(
+        markdown_path, csv_path, task_plots + diagnostics, text, html_path, records
+    )
 
 
 def _budgets_intro(protocol: ProtocolSpec) -> str:

@@ -1,10 +1,26 @@
 """A protocol's table (SPEC 5): exactly its runs, taken from the stores, scored its way.
 
-The protocol's jobs are resolved to run keys as ``suite run`` resolves them,
-so a run counts for a protocol exactly when it is one of the protocol's jobs
-(same task budget, same config): a shorter smoke run of the same algorithm,
-or a run with other overrides, is never mixed into its table. A protocol
-only partly run still gets its table, saying which runs are missing.
+The board reads records and protocol definitions only: no algorithm is
+imported and no run key recomputed. A stored run counts for one of the
+protocol's jobs when its record says it was made as that job: the same task,
+algorithm, variant and seed, the task spec the job runs under (its episode
+budget, cost limit and windows, from the task registry and the protocol), and
+no config overrides beyond its variant's (``runs.overrides``, which `suite run`
+records; a run stored before it did is taken as having none). So a shorter smoke
+run of the same algorithm, or a run with ``--set`` overrides, is never mixed
+into its table. A protocol only partly run still gets its table, saying which
+runs are missing.
+
+Which defaults the algorithm had when a run was made is not checked: the board
+cannot know the current ones without importing the algorithm, and a board
+rebuilt from a store should not change because the code's defaults moved on.
+A row is one configuration, though: where a job's runs are stored under
+several (the defaults changed and the protocol was run again), the row takes
+the configuration of its most recently finished run, and seeds not run under
+it count as missing. `suite run` and `suite status` do compare with the current
+defaults: a run made under older ones is missing to them and is run again,
+after which the board moves to the new configuration. Each run's code version
+is on the board (runs.csv, and the settings under *What the runs show*).
 
 A protocol with budgets (SPEC 4.7) has one row per (task, budget, entry): its
 entries' runs are each held to one budget d, and its fixed entries' runs
@@ -30,8 +46,8 @@ from leaderboard.aggregate import (
     task_from_dict,
 )
 from suite.errors import SuiteError
-from suite.runner import Job, resolve
-from suite.store import ResultsStore, RunKey, RunRow
+from suite.jobs import Job, job_task, task_to_dict
+from suite.store import ResultsStore, RunRow
 from suite.types import TaskSpec
 from tasks.protocols import Entry, ProtocolSpec
 
@@ -90,29 +106,34 @@ def select_protocol_runs(
     rows: dict[tuple[str, float | None, Entry], LeaderboardRow] = {}
     missing: dict[tuple[str, float | None, Entry], list[int]] = {}
     finished = 0
-    jobs = []
-    for group, job in _grouped_jobs(protocol):
-        budgets = [budget for budget in group if cost_limit is None or
-                   same_budget(budget, cost_limit)]
-        if not budgets:
-            continue
-        jobs.append(job)
-        resolved = resolve(job)
+    grouped = [
+        ([budget for budget in group if cost_limit is None or same_budget(budget, cost_limit)],
+         job)
+        for group, job in _grouped_jobs(protocol)
+    ]
+    grouped = [(budgets, job) for budgets, job in grouped if budgets]
+    jobs = [job for _, job in grouped]
+    found = _recorded_runs(stores, jobs)
+    configurations = _configurations(found)
+    for budgets, job in grouped:
+        task_spec = job_task(job)
         entry = Entry(job.algorithm, job.variant)
+        configuration = configurations.get(_job_group(job), "")
         fixed = job.cost_limit is None and protocol.task_budgets(job.task) is not None
         for budget in budgets:
             if (job.task, budget, entry) not in rows:
-                key = GroupKey(job.task, job.algorithm, job.variant, resolved.key.config_hash,
-                               budget)
+                key = GroupKey(job.task, job.algorithm, job.variant, configuration, budget)
                 rows[job.task, budget, entry] = LeaderboardRow(
-                    key, _scored_task(resolved.task, protocol, budget if fixed else None),
+                    key, _scored_task(task_spec, protocol, budget if fixed else None),
                     reference=entry == protocol.reference, fixed=fixed,
                 )
-        found = _first_done(stores, resolved.key)
-        if found is None:
+        # The first store's run of the row's configuration (a key is unique in a store).
+        run_of_row = [(store, run) for store, run in found[job]
+                      if run.key.config_hash == configuration]
+        if not run_of_row:
             missing.setdefault((job.task, job.cost_limit, entry), []).append(job.seed)
             continue
-        store, run = found
+        store, run = run_of_row[0]
         stored = task_from_dict(run.task_spec)
         score: RunScore | None = None
         for budget in budgets:
@@ -155,7 +176,7 @@ def _grouped_jobs(protocol: ProtocolSpec) -> list[tuple[tuple[float | None, ...]
         task_jobs = [job for job in jobs if job.task == task]
         budgets = protocol.task_budgets(task)
         if budgets is None:
-            own = budget_of(resolve(task_jobs[0]).task) if task_jobs else None
+            own = budget_of(job_task(task_jobs[0])) if task_jobs else None
             grouped += [((own,), job) for job in task_jobs]
             continue
         limits = sorted(budgets.limits)
@@ -163,6 +184,51 @@ def _grouped_jobs(protocol: ProtocolSpec) -> list[tuple[tuple[float | None, ...]
             grouped += [((limit,), job) for job in task_jobs if job.cost_limit == limit]
         grouped += [(tuple(limits), job) for job in task_jobs if job.cost_limit is None]
     return grouped
+
+
+def _job_group(job: Job) -> tuple:
+    """The jobs of one row's runs: a job but for its seed."""
+    return job.task, job.algorithm, job.variant, job.episodes, job.cost_limit
+
+
+def _recorded_runs(
+    stores: list[ResultsStore], jobs: list[Job]
+) -> dict[Job, list[tuple[ResultsStore, RunRow]]]:
+    """job -> the finished runs whose records say they were made as that job (see the
+    module doc), in store order; several where they were made under several configs."""
+    plain: dict[tuple, list[tuple[ResultsStore, RunRow]]] = {}
+    for store in stores:
+        for run in store.runs():
+            if run.overrides:  # made with --set: another configuration than the protocol's
+                continue
+            key = run.key
+            plain.setdefault((key.task, key.algorithm, key.variant, key.seed), []).append(
+                (store, run))
+    found = {}
+    specs: dict[tuple, dict] = {}
+    for job in jobs:
+        group = _job_group(job)
+        if group not in specs:
+            specs[group] = task_to_dict(job_task(job))
+        found[job] = [
+            (store, run)
+            for store, run in plain.get((job.task, job.algorithm, job.variant, job.seed), [])
+            if run.task_spec == specs[group]
+        ]
+    return found
+
+
+def _configurations(found: dict[Job, list[tuple[ResultsStore, RunRow]]]) -> dict[tuple, str]:
+    """Per job group (one row's runs), the config hash of its most recently finished run:
+    the configuration its row shows."""
+    newest: dict[tuple, tuple[float, str]] = {}
+    for job, runs in found.items():
+        for _, run in runs:
+            finished = run.finished_at or run.started_at or 0.0
+            group = _job_group(job)
+            if group not in newest or finished > newest[group][0]:
+                newest[group] = (finished, run.key.config_hash)
+    return {group: config_hash for group, (_, config_hash) in newest.items()}
 
 
 def _budgets_text(protocol: ProtocolSpec) -> str:
@@ -197,11 +263,3 @@ def _scored_task(task: TaskSpec, protocol: ProtocolSpec, budget: float | None) -
     if protocol.metric_range is None:
         return task
     return dataclasses.replace(task, metric_range=protocol.metric_range)
-
-
-def _first_done(stores: list[ResultsStore], key: RunKey) -> tuple[ResultsStore, RunRow] | None:
-    for store in stores:
-        run = store.find(key)
-        if run is not None and run.status == "done":
-            return store, run
-    return None

@@ -75,8 +75,18 @@ import torch
 
 from suite.checkpoints import CheckpointDir
 from suite.errors import SuiteError
+from suite.jobs import Job
 from suite.memory import keep_freed_memory
 from suite.registry import ALGORITHMS, TASKS
+from suite.resolved import (
+    JobResult,
+    ResolvedJob,
+    RunOptions,
+    make_env,
+    require_pinned_numerics,
+    resolve,
+    state_checksum,
+)
 from suite.rollout import (
     EpisodeTally,
     TrainResult,
@@ -86,18 +96,14 @@ from suite.rollout import (
     set_env_rng_state,
     step_cost,
 )
-from suite.runner import (
-    Job,
-    JobResult,
-    ResolvedJob,
-    RunOptions,
-    make_env,
-    require_pinned_numerics,
-    resolve,
-    state_checksum,
-)
 from suite.seeding import RunSeeds, run_seeds
-from suite.types import EpisodeRecord, SeedBatchedAlgorithm, TaskSpec, Transition
+from suite.types import (
+    EpisodeRecord,
+    SeedBatchedAlgorithm,
+    TaskSpec,
+    Transition,
+    policy_state_of,
+)
 
 # Called after every episode of every member with (that member's job, record,
 # diagnostics of the episode, env steps per second of that member so far).
@@ -269,7 +275,7 @@ def train_seed_batched(
     )
     # An env that cannot be pickled is saved by its generator's state, which is all
     # there is to save only between two episodes: a batch of one checkpoints then.
-    by_episode = checkpoints is not None and not env_snapshots_supported(task.id)
+    by_episode = checkpoints is not None and not env_snapshots_supported(resolved[0].job.task)
     if by_episode and len(resolved) > 1:
         raise SuiteError(
             f"{task.id}'s env cannot be pickled, so a seed batch of it cannot checkpoint; "
@@ -355,6 +361,8 @@ def train_seed_batched(
                 evals,
                 execution,
                 state_checksum(algorithm.policy(k).state_dict()),
+                # The member's final policy, the one just evaluated (suite.policies).
+                policy_state_of(algorithm.policy(k)) if options.save_policy else None,
             )
         )
     return results

@@ -5,9 +5,12 @@
     suite run --task nav2d --algo sac --seeds 0-4 [--episodes N] [--cost-limit D] [--db PATH]
               [--workers K]
     suite run --protocol main [--dry-run] [--backend ray [--address ADDR]]
+    suite run --task nav2d --algo my_module:MyAlgo   (a class of your own; plugins: suite.plugins)
     suite status [--protocol main] [--db PATH]
     suite leaderboard [--protocol main] [--db PATH] [--out DIR] [--cost-limit D]
+    suite leaderboard --records DIR/records.db.xz [--out DIR]
     suite bench [--quick] [--only envs,algos,train,batch,floor,numerics] [--out DIR]
+    suite render --db PATH (--run ID | --task T --algo A [--seed S]) [--episodes N] [--out F.gif]
 
 Every user error is one line on stderr naming the problem and the fix (exit 2).
 """
@@ -24,7 +27,7 @@ from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 
-from suite.errors import SuiteError
+from suite.errors import SuiteError, user_errors
 
 DEFAULT_DB = "results/suite.db"
 DEFAULT_OUT = "results/leaderboard"
@@ -103,15 +106,24 @@ def build_parser() -> argparse.ArgumentParser:
                      help="train up to K seeds of one job together as a batched ensemble, "
                      "where the algorithm can (see `suite list`); 1: every job alone "
                      f"(default {DEFAULT_SEED_BATCH})")
+    run.add_argument("--save-policy", action=argparse.BooleanOptionalAction, default=True,
+                     help="keep each finished run's final policy in DB.policies/ (about 80 KB "
+                     "a run), so that `suite render` can replay it (default: on)")
 
     status = commands.add_parser("status", help="done, running, failed and missing jobs")
     _add_selection(status, required=False)
 
     board = commands.add_parser("leaderboard", help="write the leaderboard from the store")
     board.add_argument("--db", action="append", metavar="PATH",
-                       help=f"results database, repeatable to merge several (default {DEFAULT_DB})")
-    board.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
-    board.add_argument("--task", help="only these task id(s), comma-separated")
+                       help="results database or a board's records.db.xz, repeatable to merge "
+                       f"several (default {DEFAULT_DB})")
+    board.add_argument("--records", metavar="PATH",
+                       help="rebuild the board these records were written for (a board folder "
+                       "or its records.db.xz) into --out, from them alone")
+    board.add_argument("--out", help=f"output directory (default {DEFAULT_OUT}, and "
+                       f"{DEFAULT_OUT}/PROTOCOL with --protocol: the boards' layout, in which "
+                       "the pages link each other)")
+    board.add_argument("--task", help="only these task id(s), comma-separated (or module:SPEC)")
     board.add_argument("--protocol", help="the table of one protocol (see `suite list`)")
     board.add_argument("--cost-limit", metavar="D",
                        help="only the rows held to the per-episode cost budget D (a budget "
@@ -127,13 +139,22 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a comma list of envs, algos, train, batch, floor, numerics (default: all)")
     bench.add_argument("--out", default="leaderboard/bench",
                        help="directory of bench.csv and bench.md (default leaderboard/bench)")
+
+    from suite.render import add_arguments as add_render_arguments
+
+    render = commands.add_parser(
+        "render", help="replay a finished run's saved policy: a GIF/MP4 of held-out episodes "
+        "and a PNG of its paths")
+    add_render_arguments(render)
     return parser
 
 
 def _add_selection(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
     parser.add_argument("--protocol", help="a named grid of SPEC 5 (see `suite list`)")
-    parser.add_argument("--task", help="task id(s), comma-separated (see `suite list`)")
-    parser.add_argument("--algo", help="algorithm id(s), comma-separated")
+    parser.add_argument("--task", help="task id(s), comma-separated (see `suite list`), or "
+                        "module:SPEC, a TaskSpec of your own")
+    parser.add_argument("--algo", help="algorithm id(s), comma-separated, or module:Class, an "
+                        "algorithm class of your own")
     parser.add_argument("--variant", default="default", help="named variant(s) of the algorithm")
     parser.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default: the task's or protocol's)")
     parser.add_argument("--episodes", type=int, help="episode budget (default: the task's)")
@@ -149,8 +170,8 @@ def _add_selection(parser: argparse.ArgumentParser, *, required: bool = True) ->
 def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
     """(title, jobs) named by --protocol or by --task/--algo; [] when nothing is named
     and that is allowed (`suite status`)."""
+    from suite.jobs import Job, check_cost_limit
     from suite.registry import PROTOCOLS, TASKS
-    from suite.runner import Job, check_cost_limit
 
     overrides = parse_overrides(args.set)
     cost_limit = None if args.cost_limit is None else check_cost_limit(args.cost_limit)
@@ -217,6 +238,7 @@ def command_run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     from suite.checkpoints import default_checkpoint_dir
     from suite.driver import run_jobs
+    from suite.policies import default_policy_dir
     from suite.progress import RunProgress, format_duration
     from suite.runner import RunOptions, code_version, resolve
     from suite.status import job_statuses, render_statuses
@@ -243,6 +265,7 @@ def command_run(args: argparse.Namespace) -> int:
         checkpoint_dir=checkpoint_dir if args.checkpoint_every else None,
         checkpoint_every=args.checkpoint_every,
         code_version=version,
+        save_policy=args.save_policy,
     )
     executor = make_executor(args, options)
     start = time.monotonic()
@@ -260,6 +283,7 @@ def command_run(args: argparse.Namespace) -> int:
                 checkpoint_dir=checkpoint_dir,
                 version=version,
                 seed_batch=args.seed_batch,
+                policy_dir=str(default_policy_dir(args.db)) if args.save_policy else None,
             )
         except KeyboardInterrupt:
             progress.message(interrupted_message(args.db, resolved, store, options))
@@ -322,6 +346,7 @@ def command_status(args: argparse.Namespace) -> int:
     checkpoint_dir = str(default_checkpoint_dir(args.db))
     with ResultsStore.open(args.db) as store:
         if jobs:
+            _check_algorithms_known(jobs, store)
             print(render_statuses(job_statuses([resolve(job) for job in jobs], store,
                                                checkpoint_dir), title))
             return 0
@@ -342,12 +367,35 @@ def command_status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_algorithms_known(jobs: list, store) -> None:
+    """An algorithm this process does not know, though the store holds runs of it (one a
+    script registered at run time): one line saying why and what to do."""
+    from suite.errors import UnknownIdError
+    from suite.registry import ALGORITHMS
+
+    for algorithm in dict.fromkeys(job.algorithm for job in jobs):
+        try:
+            ALGORITHMS.get(algorithm)
+        except UnknownIdError as error:
+            held = sum(run.key.algorithm == algorithm for run in store.runs(status=None))
+            if not held:
+                raise
+            raise UnknownIdError(
+                f"{error}. {store.path} holds {held} run(s) of {algorithm!r}, registered by a "
+                "program this command does not run: run `suite status` through that program, "
+                "or make the algorithm a plugin (entry-point group safe_rl_suite.algorithms) or "
+                "name it as --algo module:Class, which every command and worker finds itself"
+            ) from None
+
+
 def command_leaderboard(args: argparse.Namespace) -> int:
     from leaderboard.build import build_leaderboard, build_protocol_leaderboard
+    from leaderboard.records import open_store
+    from suite.jobs import check_cost_limit
     from suite.registry import PROTOCOLS, TASKS
-    from suite.runner import check_cost_limit
-    from suite.store import ResultsStore
 
+    if args.records is not None:
+        return _rebuild_leaderboard(args)
     paths = args.db or [DEFAULT_DB]
     for path in paths:
         if not Path(path).exists():
@@ -360,15 +408,35 @@ def command_leaderboard(args: argparse.Namespace) -> int:
         TASKS.get(task_id)  # an unknown id is one line naming the known ones
     # Checked before the stores are opened: a bad value is one line (a ConfigError), exit 2.
     cost_limit = None if args.cost_limit is None else check_cost_limit(args.cost_limit)
+    out = args.out or (DEFAULT_OUT if protocol is None else f"{DEFAULT_OUT}/{protocol.id}")
     with ExitStack() as stack:
-        stores = [stack.enter_context(ResultsStore.open(path)) for path in paths]
+        stores = [stack.enter_context(open_store(path)) for path in paths]
         if protocol is not None:
-            files = build_protocol_leaderboard(stores, protocol, args.out, cost_limit)
+            files = build_protocol_leaderboard(stores, protocol, out, cost_limit)
         else:
-            files = build_leaderboard(stores, args.out, tasks, cost_limit=cost_limit)
+            files = build_leaderboard(stores, out, tasks, cost_limit=cost_limit)
     print(files.text)
-    print(f"wrote {files.markdown}, {files.csv}, {files.html}"
+    print(f"wrote {files.markdown}, {files.csv}, {files.html}, {files.records}"
           + "".join(f", {path}" for path in files.plots))
+    return 0
+
+
+def _rebuild_leaderboard(args: argparse.Namespace) -> int:
+    """`suite leaderboard --records PATH`: the board the records say, from them alone."""
+    from leaderboard.build import rebuild_leaderboard
+
+    given = [flag for flag, value in (("--db", args.db), ("--protocol", args.protocol),
+                                      ("--task", args.task), ("--cost-limit", args.cost_limit))
+             if value]
+    if given:
+        raise SuiteError(
+            f"--records rebuilds the board its file was written for; drop {', '.join(given)} "
+            "(or pass the file as --db to build another board from its runs)"
+        )
+    files = rebuild_leaderboard(args.records, args.out or DEFAULT_OUT)
+    print(files.text)
+    print(f"rebuilt from {args.records}: wrote {files.markdown}, {files.csv}, {files.html}, "
+          f"{files.records}" + "".join(f", {path}" for path in files.plots))
     return 0
 
 
@@ -411,8 +479,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             return command_status(args)
         if args.command == "bench":
             return command_bench(args)
+        if args.command == "render":
+            from suite.render import command_render
+
+            return command_render(args)
         return command_leaderboard(args)
-    except SuiteError as error:
+    except user_errors() as error:  # the suite's and the envs' own
         print(f"error: {error}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # `suite leaderboard | head`: the reader left, nothing is wrong

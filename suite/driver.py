@@ -42,17 +42,22 @@ def run_jobs(
     checkpoint_dir: str | None = None,
     version: str | None = None,
     seed_batch: int = 1,
+    policy_dir: str | None = None,
 ) -> RunSummary:
     """Run what is not yet done. Resolve jobs first (:func:`suite.runner.resolve`), so
     every bad id or key fails before the store is touched. ``checkpoint_dir`` is
     where the executor's jobs checkpoint; a run's file goes once it is stored.
     ``seed_batch`` > 1 trains up to that many seeds of one job together
-    (:mod:`suite.planning`); 1 runs every job alone."""
+    (:mod:`suite.planning`); 1 runs every job alone. With ``policy_dir`` each finished
+    run's final policy (``JobResult.policy``, which the executor's
+    ``RunOptions.save_policy`` asks for) is saved there (:mod:`suite.policies`) before
+    the run is marked done; a run whose algorithm cannot give one is one line."""
     summary = RunSummary()
     pending: dict[Job, tuple[ResolvedJob, int]] = {}
     version = code_version() if version is None else version
     costs = store.seconds_per_episode()
     checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
+    unsaved: set[str] = set()  # algorithms whose runs keep no policy (said once each)
     for item in resolved:
         existing = store.find(item.key)
         if existing is not None and existing.status == "done":
@@ -64,6 +69,7 @@ def run_jobs(
             config=config_to_dict(item.config),
             task_spec=task_to_dict(item.task),
             code_version=version,
+            overrides=item.overrides,
         )
         pending[item.job] = (item, run_id)
     if summary.skipped:
@@ -109,6 +115,8 @@ def run_jobs(
             progress.message(f"[red]failed[/red] {job.label}: {message}")
             progress.finish(job, failed=True)
             continue
+        if policy_dir is not None:
+            _save_policy(policy_dir, item, version, result.policy, progress, unsaved)
         store.finish_run(
             run_id,
             result.episodes,
@@ -133,6 +141,36 @@ def run_jobs(
         )
         progress.finish(job)
     return summary
+
+
+def _save_policy(
+    policy_dir: str,
+    item: ResolvedJob,
+    version: str,
+    state: dict | None,
+    progress: RunProgress,
+    unsaved: set[str],
+) -> None:
+    """Save a finished run's policy; where there is none, or it cannot be written, one line
+    (once per algorithm for the first) and the run is stored all the same."""
+    from suite.policies import save_policy, unsaved_reason
+
+    algorithm = item.job.algorithm
+    if state is None:
+        if algorithm not in unsaved:
+            unsaved.add(algorithm)
+            progress.message(
+                f"[yellow]no policy saved[/yellow] for the runs of {algorithm}: "
+                f"{unsaved_reason(algorithm)}"
+            )
+        return
+    try:
+        save_policy(policy_dir, item.key, version, state)
+    except OSError as error:
+        progress.message(
+            f"[yellow]no policy saved[/yellow] for {item.job.label}: cannot write {policy_dir} "
+            f"({error})"
+        )
 
 
 def _checkpointing(executor: Executor) -> bool:

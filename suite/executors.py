@@ -18,9 +18,10 @@ import traceback
 from collections.abc import Callable, Iterator
 from concurrent import futures
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
-from suite.errors import SuiteError
+from suite.errors import SuiteError, user_errors
+from suite.registry import install_registrations, runtime_registrations
 from suite.runner import Job, JobResult, RunOptions, execute
 from suite.types import EpisodeRecord
 
@@ -100,7 +101,7 @@ class LocalExecutor:
         for unit in units:
             try:
                 results: list[JobResult] | BaseException = run_unit(unit, self.options, on_episode)
-            except (SuiteError, JobFailed) as error:
+            except (*user_errors(), JobFailed) as error:
                 results = error
             yield from unit_outcomes(unit, results)
 
@@ -108,10 +109,14 @@ class LocalExecutor:
         self, units: list[Unit], on_episode: EpisodeProgress
     ) -> Iterator[tuple[Job, JobResult | BaseException]]:
         context = multiprocessing.get_context("spawn")  # no forked torch or sqlite state
-        with context.Manager() as manager:
+        with _start_manager(context) as manager:
             events = manager.Queue()
+            # Spawned workers start with the registries of a fresh process: what this one
+            # registered at run time (a program using the suite as a library) goes with them.
+            registrations = runtime_registrations(job for unit in units for job in unit_jobs(unit))
             pool = futures.ProcessPoolExecutor(
-                max_workers=min(self.workers, len(units)), mp_context=context
+                max_workers=min(self.workers, len(units)), mp_context=context,
+                initializer=install_registrations, initargs=(registrations,),
             )
             try:
                 pending = {
@@ -137,15 +142,27 @@ class LocalExecutor:
             pool.shutdown(wait=True)
 
 
+def _start_manager(context: Any) -> Any:
+    """The pool's event queue server, or one line saying why no process could start."""
+    try:
+        return context.Manager()
+    except (EOFError, OSError) as error:
+        raise SuiteError(
+            f"the worker processes did not start ({type(error).__name__}): a script that runs "
+            "the suite must call it under `if __name__ == \"__main__\":` (spawned workers "
+            "import the script again), or pass --workers 1"
+        ) from None
+
+
 def run_job(
     job: Job, options: RunOptions, emit: Callable[[EpisodeRecord, float], None]
 ) -> JobResult:
     """The job function every executor runs: :func:`suite.runner.execute`, with a bug
     in an algorithm turned into :class:`JobFailed` carrying the worker's traceback
-    (a :class:`SuiteError` is a user error and passes as it is)."""
+    (a user error, :func:`suite.errors.user_errors`, passes as it is)."""
     try:
         return execute(job, lambda record, _diagnostics, rate: emit(record, rate), options)
-    except SuiteError:
+    except user_errors():
         raise
     except Exception as error:  # noqa: BLE001  (carried to the driver with its traceback)
         raise JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc()) from None
@@ -164,7 +181,7 @@ def run_batch(
             lambda job, record, _diagnostics, rate: emit(job, record, rate),
             options,
         )
-    except SuiteError:
+    except user_errors():
         raise
     except Exception as error:  # noqa: BLE001  (carried to the driver with its traceback)
         raise JobFailed(f"{type(error).__name__}: {error}", traceback.format_exc()) from None

@@ -39,15 +39,17 @@ import logging
 from collections.abc import Iterator
 from typing import Any, Self
 
-from suite.errors import SuiteError
+from suite.errors import SuiteError, user_errors
 from suite.executors import (
     EpisodeProgress,
     JobFailed,
     Unit,
     default_workers,
     run_unit,
+    unit_jobs,
     unit_outcomes,
 )
+from suite.registry import Registrations, install_registrations, runtime_registrations
 from suite.runner import Job, JobResult, RunOptions
 from suite.types import EpisodeRecord
 
@@ -168,7 +170,13 @@ class RayExecutor:
         # a segfault) than a lost node, and the driver records it as failed; the next
         # `suite run` restarts failed runs.
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_worker)
-        pending = {task.remote(unit, self.options, inbox, run_id): unit for unit in units}
+        # What this process registered at run time (suite.registry), which Ray's workers,
+        # started without it, install before they resolve their jobs.
+        registrations = ray.put(
+            runtime_registrations(job for unit in units for job in unit_jobs(unit)))
+        pending = {
+            task.remote(unit, self.options, inbox, run_id, registrations): unit for unit in units
+        }
         try:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1, timeout=_POLL_SECONDS)
@@ -212,9 +220,13 @@ class _ProgressInbox:
         return events
 
 
-def _ray_worker(unit: Unit, options: RunOptions, inbox: Any, run_id: int) -> list[JobResult]:
+def _ray_worker(
+    unit: Unit, options: RunOptions, inbox: Any, run_id: int, registrations: Registrations
+) -> list[JobResult]:
     """The body of a Ray task: the unit's job function, with its episodes pushed to the inbox."""
     import ray
+
+    install_registrations(registrations)
 
     pushed: list[Any] = []  # the last push only: an actor runs one caller's calls in order
 
@@ -232,12 +244,12 @@ def _ray_worker(unit: Unit, options: RunOptions, inbox: Any, run_id: int) -> lis
 
 def _outcome(ray: Any, ref: Any, unit: Unit) -> list[JobResult] | BaseException:
     """A finished task's result, or the exception the job function raised (unwrapped
-    from Ray's RayTaskError, so the driver sees the JobFailed or SuiteError itself)."""
+    from Ray's RayTaskError, so the driver sees the JobFailed or user error itself)."""
     try:
         return ray.get(ref)
     except ray.exceptions.RayTaskError as error:
         cause = error.cause
-        if isinstance(cause, (JobFailed, SuiteError)):
+        if isinstance(cause, (JobFailed, *user_errors())):
             return cause
         # Raised outside the job function (the suite not importable on that node, an
         # unpicklable exception, ...): Ray's text carries the remote traceback.

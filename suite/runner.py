@@ -1,6 +1,6 @@
 """Jobs: (task, algorithm, variant, seed) -> records. Pure, so any executor can run them.
 
-A :class:`Job` names what to run; :func:`resolve` turns it into the task spec
+A :class:`~suite.jobs.Job` names what to run; :func:`resolve` turns it into the task spec
 and config (raising a one-line error for anything unknown); :func:`execute`
 builds the env and the algorithm, trains through :func:`suite.rollout.train`
 and returns a :class:`JobResult`. Workers never touch the results store.
@@ -8,118 +8,33 @@ and returns a :class:`JobResult`. Workers never touch the results store.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import subprocess
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-import gymnasium as gym
-
-from suite.config import build_config, config_hash, config_to_dict
-from suite.errors import ConfigError, SuiteError
-from suite.registry import ALGORITHMS, DEFAULT_VARIANT, TASKS
+from suite.jobs import (  # noqa: F401  (Job, check_cost_limit, task_to_dict: also this module's)
+    Job,
+    check_cost_limit,
+    task_to_dict,
+)
+from suite.registry import ALGORITHMS
+from suite.resolved import (  # noqa: F401  (also this module's names, as before)
+    JobResult,
+    ResolvedJob,
+    RunOptions,
+    make_env,
+    require_pinned_numerics,
+    resolve,
+    state_checksum,
+)
 from suite.rollout import EpisodeCallback, TrainState, evaluate, train
 from suite.seeding import run_seeds
-from suite.store import RunKey
-from suite.types import EpisodeRecord, TaskSpec
+from suite.types import policy_state_of
 
-
-@dataclass(frozen=True)
-class Job:
-    task: str
-    algorithm: str
-    seed: int
-    variant: str = DEFAULT_VARIANT
-    episodes: int | None = None  # overrides the task's budget
-    overrides: tuple[tuple[str, Any], ...] = ()  # config overrides on top of the variant's
-    cost_limit: float | None = None  # a per-episode budget d in place of the task's limit
-
-    @property
-    def label(self) -> str:
-        variant = "" if self.variant == DEFAULT_VARIANT else f"/{self.variant}"
-        budget = "" if self.cost_limit is None else f" d={self.cost_limit:g}"
-        return f"{self.task}{budget} {self.algorithm}{variant} seed {self.seed}"
-
-
-@dataclass(frozen=True)
-class ResolvedJob:
-    job: Job
-    task: TaskSpec
-    algorithm_class: type
-    config: Any
-    key: RunKey
-
-
-@dataclass
-class JobResult:
-    job: Job
-    episodes: list[EpisodeRecord] = field(default_factory=list)
-    diagnostics: list[dict[str, float]] = field(default_factory=list)
-    wall_seconds: float = 0.0
-    env_steps: int = 0
-    evals: list[EpisodeRecord] = field(default_factory=list)  # held-out, deterministic policy
-    # How it ran: "single" (one seed) or "seed-batch of K" (suite.batched).
-    execution: str = "single"
-    # sha256 of the final policy's parameters (state_checksum): what the golden runs pin.
-    final_checksum: str = ""
-
-
-def resolve(job: Job) -> ResolvedJob:
-    """Look up everything a job names; unknown ids and keys raise one-line errors."""
-    task = TASKS.get(job.task)
-    if job.episodes is not None:
-        if job.episodes < 1:
-            raise ConfigError(f"--episodes must be at least 1, got {job.episodes}")
-        task = dataclasses.replace(task, episodes=job.episodes)
-    if job.cost_limit is not None:
-        task = task.with_episode_budget(check_cost_limit(job.cost_limit))
-    entry = ALGORITHMS.get(job.algorithm)
-    overrides = {**entry.variant_overrides(job.variant), **dict(job.overrides)}
-    algorithm_class = entry.load()
-    config = build_config(entry.load_config(), overrides)
-    fingerprint = config_hash({"config": config_to_dict(config), "task": task_to_dict(task)})
-    key = RunKey(job.task, job.algorithm, job.variant, fingerprint, job.seed)
-    return ResolvedJob(job, task, algorithm_class, config, key)
-
-
-def check_cost_limit(value: Any) -> float:
-    """A per-episode budget d: a finite number >= 0, or a one-line error naming the fix."""
-    try:
-        budget = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(
-            f"--cost-limit must be a number (a per-episode cost budget, e.g. 15), got {value!r}"
-        ) from None
-    if not (math.isfinite(budget) and budget >= 0):
-        raise ConfigError(
-            f"--cost-limit must be a finite number >= 0 (a per-episode cost budget), got {value!r}"
-        )
-    return budget
-
-
-def task_to_dict(task: TaskSpec) -> dict[str, Any]:
-    return config_to_dict(task)
-
-
-def make_env(task: TaskSpec) -> gym.Env:
-    import envs  # noqa: F401  (registers the suite's env ids)
-
-    return gym.make(task.env_id, **dict(task.env_kwargs))
-
-
-@dataclass(frozen=True)
-class RunOptions:
-    """How a job is executed; never part of what it computes (nor of its run key)."""
-
-    checkpoint_dir: str | None = None  # where long runs save themselves; None: nowhere
-    checkpoint_every: int = 0  # episodes between checkpoints; 0: never
-    code_version: str = ""  # a checkpoint of another version is not resumed
+DEFAULT_OPTIONS = RunOptions()  # frozen: one shared default is safe
 
 
 def execute(
-    job: Job, on_episode: EpisodeCallback | None = None, options: RunOptions = RunOptions()
+    job: Job, on_episode: EpisodeCallback | None = None, options: RunOptions = DEFAULT_OPTIONS
 ) -> JobResult:
     """Run one job to completion in this process and return its records.
 
@@ -199,52 +114,8 @@ def execute(
     return JobResult(
         job, result.episodes, result.diagnostics, result.wall_seconds, result.total_steps, evals,
         final_checksum=state_checksum(algorithm.state_dict()),
+        policy=policy_state_of(algorithm) if options.save_policy else None,
     )
-
-
-def state_checksum(state: Any) -> str:
-    """sha256 of a (nested) state dict: every tensor's dtype, shape and bytes, and every
-    plain value's repr, in order. Equal checksums: bit-equal states."""
-    import hashlib
-
-    import numpy as np
-    import torch
-
-    digest = hashlib.sha256()
-
-    def visit(value: Any) -> None:
-        if isinstance(value, torch.Tensor):
-            value = value.detach().contiguous().numpy()
-        if isinstance(value, np.ndarray):
-            digest.update(f"{value.dtype}{value.shape}".encode())
-            digest.update(np.ascontiguousarray(value).tobytes())
-        elif isinstance(value, dict):
-            for key in value:
-                digest.update(repr(key).encode())
-                visit(value[key])
-        elif isinstance(value, (list, tuple)):
-            for item in value:
-                visit(item)
-        else:
-            digest.update(repr(value).encode())
-
-    visit(state)
-    return digest.hexdigest()
-
-
-def require_pinned_numerics() -> None:
-    """Refuse to train where this process does not compute with the pinned kernels
-    (suite.numerics): its numbers would depend on the CPU, not on the run key."""
-    from suite.numerics import check_pinned
-
-    problem = check_pinned()
-    if problem:
-        raise SuiteError(
-            f"this process does not compute with the suite's pinned numerics: {problem}. "
-            "Import suite before numpy and torch (or start Python with the variables of "
-            "suite.numerics.PINNED_ENVIRONMENT set), or set SUITE_NUMERICS=native to train "
-            "with this CPU's own kernels (numbers then depend on the CPU)"
-        )
 
 
 def code_version() -> str:

@@ -13,7 +13,8 @@ import dataclasses
 import inspect
 import textwrap
 
-from suite.errors import SuiteError
+from suite.errors import SuiteError, UnknownIdError
+from suite.types import TaskSpec
 
 
 def field_comments(cls: type) -> dict[str, str]:
@@ -101,10 +102,18 @@ def show(name: str) -> str:
     """An algorithm's or a task's page; an id that is neither is one line naming both lists."""
     from suite.registry import ALGORITHMS, TASKS
 
-    if name in ALGORITHMS.ids():
-        return show_algorithm(name)
-    if name in TASKS.ids():
-        return show_task(name)
+    if ":" in name:  # a reference (module:Class or module:SPEC): whichever it names
+        from suite.plugins import load_reference
+
+        return (show_task if isinstance(load_reference(name, "show"), TaskSpec)
+                else show_algorithm)(name)
+    # Looked up one by one: a built-in id never reads the installed plugins.
+    for registry, page in ((ALGORITHMS, show_algorithm), (TASKS, show_task)):
+        try:
+            registry.get(name)
+        except UnknownIdError:
+            continue
+        return page(name)
     raise SuiteError(
         f"{name!r} is neither an algorithm ({', '.join(ALGORITHMS.ids())}) nor a task "
         f"({', '.join(TASKS.ids())}); see `suite list`"

@@ -3,7 +3,10 @@
 Tables:
 - ``runs``: one row per job, keyed by (task, algorithm, variant, config_hash,
   seed); ``config_hash`` covers the algorithm config and the task spec (its
-  budget included), so a changed setting is a new run, never a silent reuse.
+  budget included), so a changed setting is a new run, never a silent reuse;
+  ``overrides`` keeps the config values the run's ``--set`` overrides changed
+  from its variant's defaults, which tells the leaderboard a protocol's runs
+  from the others without recomputing any key (leaderboard.protocol).
 - ``episodes``: one row per training episode of a finished run.
 - ``diagnostics``: per run and episode, the mean of each value the
   algorithm's ``update()`` reported in that episode (losses, multipliers...).
@@ -51,6 +54,7 @@ CREATE TABLE IF NOT EXISTS runs (
     episodes_done INTEGER,
     driver TEXT,
     execution TEXT,
+    overrides TEXT,
     UNIQUE (task, algorithm, variant, config_hash, seed)
 );
 CREATE TABLE IF NOT EXISTS episodes (
@@ -128,6 +132,11 @@ class RunRow:
     driver: str | None = None  # "host:pid" of the `suite run` that started it
     # "single" or "seed-batch of K" (suite.batched); None: stored before it was recorded
     execution: str | None = None
+    # The config keys its --set overrides changed from its variant's defaults, with their
+    # values: {} for a plain run, which is what counts for a protocol (leaderboard.protocol);
+    # None: stored before it was recorded.
+    overrides: dict[str, Any] | None = None
+    finished_at: float | None = None
 
 
 class ResultsStore:
@@ -187,8 +196,13 @@ class ResultsStore:
         config: dict[str, Any],
         task_spec: dict[str, Any],
         code_version: str,
+        overrides: dict[str, Any] | None = None,
     ) -> int:
-        """Mark ``key`` running, clearing whatever an interrupted attempt left."""
+        """Mark ``key`` running, clearing whatever an interrupted attempt left.
+
+        ``overrides``: the config values the run's --set overrides changed from its
+        variant's defaults ({} for none; None leaves them unrecorded).
+        """
         with self._connection:
             existing = self.find(key)
             if existing is not None:
@@ -197,8 +211,8 @@ class ResultsStore:
                 self._connection.execute("DELETE FROM runs WHERE run_id=?", (existing.run_id,))
             cursor = self._connection.execute(
                 "INSERT INTO runs (task, algorithm, variant, config_hash, seed, episodes_budget,"
-                " status, config, task_spec, code_version, started_at, driver)"
-                " VALUES (?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?)",
+                " status, config, task_spec, code_version, started_at, driver, overrides)"
+                " VALUES (?, ?, ?, ?, ?, ?, 'running', ?, ?, ?, ?, ?, ?)",
                 (
                     key.task,
                     key.algorithm,
@@ -211,6 +225,7 @@ class ResultsStore:
                     code_version,
                     time.time(),
                     driver_id(),
+                    None if overrides is None else json.dumps(overrides, sort_keys=True),
                 ),
             )
             return int(cursor.lastrowid)
@@ -368,6 +383,8 @@ class ResultsStore:
             error=values["error"],
             driver=values["driver"],
             execution=values["execution"],
+            overrides=None if values["overrides"] is None else json.loads(values["overrides"]),
+            finished_at=values["finished_at"],
         )
 
 
@@ -394,6 +411,7 @@ ADDED_COLUMNS = {
     "episodes_done": "INTEGER",
     "driver": "TEXT",
     "execution": "TEXT",
+    "overrides": "TEXT",
 }
 
 

@@ -146,6 +146,35 @@ class ResetObserver(Protocol):
 
 
 @runtime_checkable
+class PolicyState(Protocol):
+    """The optional pair by which a finished run keeps its final policy (:mod:`suite.policies`).
+
+    ``policy_state()`` is only what acting deterministically needs (the actor's
+    parameters, any observation normalisation; no critic, optimiser, replay or
+    random stream), as tensors, plain containers and numbers (``torch.load(...,
+    weights_only=True)`` reads it), copied; taking it draws no random number and
+    changes nothing. ``load_policy_state(state)`` on an algorithm built from the
+    run's config and task makes ``act(obs, deterministic=True)`` act as the saved
+    policy did. An :class:`Algorithm` defines the pair itself; for a
+    :class:`SeedBatchedAlgorithm` it is the finished member's ``policy(member)``
+    that does (a saved policy is loaded into a one-member ensemble whose member 0
+    is finished at once). Without the pair a run's policy is not saved, and
+    ``suite run`` says so.
+    """
+
+    def policy_state(self) -> dict[str, Any]: ...
+
+    def load_policy_state(self, state: dict[str, Any]) -> None: ...
+
+
+def policy_state_of(policy: Any) -> dict[str, Any] | None:
+    """``policy.policy_state()`` where it has the :class:`PolicyState` pair, else None."""
+    if isinstance(policy, PolicyState):
+        return policy.policy_state()
+    return None
+
+
+@runtime_checkable
 class SeedBatchedAlgorithm(Protocol):
     """K runs of one algorithm that differ only in their seed, trained in lockstep
     by :func:`suite.batched.train_seed_batched` as one batched ensemble; one run

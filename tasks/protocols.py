@@ -99,7 +99,7 @@ class ProtocolSpec:
     def jobs(self) -> list:
         """Every job of the grid, in table order (task, entry, seed); in a budget protocol,
         per task the headline budget first, then the other budgets, then the fixed entries."""
-        from suite.runner import Job
+        from suite.jobs import Job
 
         jobs = []
         for task in self.tasks:
@@ -226,6 +226,18 @@ BULLET = ProtocolSpec(
     description="the PyBullet world (kinematic vehicle): as main, 5 seeds, 500 episodes",
     claims=SAFER_THAN_BASELINES,
 )
+# The classical planners alone (issue 16): what a method that learns nothing reaches on
+# the reference task, with the grid-search reference planner as the yardstick. Their
+# rows are also on main, hard, bullet and budget, beside the learners.
+PLANNERS = ProtocolSpec(
+    id="planners",
+    tasks=("nav2d",),
+    entries=PLANNER_ENTRIES,
+    seeds=FIVE_SEEDS,
+    reference=Entry("reference-planner"),
+    description="SafeNav2D: the potential field, the dynamic window and the reference planner "
+    "(a grid search under the task's own cost), 5 seeds of 500 episodes, nothing learned",
+)
 
 # SPEC 4.7 `budget`: three per-episode budgets per task that bind for SAC, about 0.2x,
 # 0.4x and 0.8x of its measured final-window episode cost (nav2d 41.0, 5 seeds of the
@@ -265,4 +277,4 @@ BUDGET = ProtocolSpec(
     "references",
 )
 
-PROTOCOLS = (MAIN, ABLATION, LAMBDA, MATRIX, HARD, POINT_GOAL, BULLET, BUDGET)
+PROTOCOLS = (MAIN, ABLATION, LAMBDA, MATRIX, HARD, POINT_GOAL, BULLET, PLANNERS, BUDGET)

@@ -17,6 +17,7 @@ by :func:`suite.batched.train_seed_batched`. Here, once:
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -291,6 +292,13 @@ class DeterministicActorPolicy:
         return {"actor": self.actor.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+
+    # suite.types.PolicyState: the actor is all that acting needs.
+    def policy_state(self) -> dict[str, Any]:
+        return {"actor": copy.deepcopy(self.actor.state_dict())}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])
 
 

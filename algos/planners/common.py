@@ -160,3 +160,10 @@ class Planner:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state:
             raise ConfigError(f"a planner has no state, got keys {sorted(state)}")
+
+    # suite.types.PolicyState: a planner is its config and the task, both stored with the run.
+    def policy_state(self) -> dict[str, Any]:
+        return {}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        self.load_state_dict(state)

@@ -21,7 +21,7 @@ from typing import Any
 import gymnasium as gym
 
 from suite.bench.core import BASELINE_ENV_ID, Budget, Row, Work, random_actions, repeated_rates
-from suite.registry import load_entry_point
+from suite.entries import load_entry_point
 
 # An env that neither truncates itself nor registers a TimeLimit: Gymnasium's usual limit.
 FALLBACK_EPISODE_STEPS = 1000

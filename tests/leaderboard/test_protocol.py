@@ -140,3 +140,20 @@ def test_protocols_are_found_by_id(tmp_path, store):
 )
 def test_seed_lists_read_as_the_cli_writes_them(seeds, text):
     assert format_seeds(seeds) == text
+
+
+def test_a_protocol_board_goes_to_its_own_folder_by_default(tmp_path, monkeypatch):
+    # The boards' layout (leaderboard.boards): the all-runs board in results/leaderboard,
+    # each protocol's beside it in results/leaderboard/<protocol>, so neither overwrites
+    # the other when --out is left out.
+    from suite.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        write_protocol_runs(store, TINY_PROTOCOL, TINY_RUNS)  # nav2d runs, none of hard's
+    assert main(["leaderboard", "--protocol", "hard", "--db", "r.db"]) == 0
+    assert main(["leaderboard", "--db", "r.db"]) == 0
+    board = tmp_path / "results" / "leaderboard"
+    assert (board / "hard" / "index.html").exists() and (board / "index.html").exists()
+    assert "missing" in (board / "hard" / "leaderboard.md").read_text(encoding="utf-8")
+    assert 'href="hard/index.html"' in (board / "index.html").read_text(encoding="utf-8")

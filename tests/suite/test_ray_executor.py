@@ -44,10 +44,12 @@ class CrashingPolicy(RandomPolicy):
 def register_test_algorithms():
     """Ray's worker setup hook. Only Ray workers resolve jobs, so the test-only
     algorithms are registered there, never in this process (where the
-    every-algorithm tests would see them)."""
+    every-algorithm tests would see them). Their ids are no other test's: a driver
+    hands what it registered at run time to its workers (suite.registry), and
+    tests.suite.test_grid_faults registers its own "crashing-policy" in this process."""
     for algorithm_id, name in [("raising-policy", "RaisingPolicy"),
                                ("nan-action-policy", "NaNActionPolicy"),
-                               ("crashing-policy", "CrashingPolicy")]:
+                               ("worker-crashing-policy", "CrashingPolicy")]:
         if algorithm_id not in ALGORITHMS.ids():
             register_algorithm(algorithm_id, f"{__name__}:{name}", description="test only")
 
@@ -110,7 +112,7 @@ def test_failures_come_back_as_their_exceptions_and_the_others_finish(executor):
     healthy = Job("nav2d", "random", 0, episodes=1)
     jobs = [Job("nav2d", "raising-policy", 0, episodes=1), healthy,
             Job("nav2d", "nan-action-policy", 0, episodes=1),
-            Job("nav2d", "crashing-policy", 0, episodes=1)]
+            Job("nav2d", "worker-crashing-policy", 0, episodes=1)]
     results = dict(executor.run(jobs, lambda *event: None))
     raised = results[jobs[0]]
     assert type(raised) is JobFailed and str(raised) == "RuntimeError: broken update"
@@ -119,8 +121,18 @@ def test_failures_come_back_as_their_exceptions_and_the_others_finish(executor):
     assert "non-finite action" in str(results[jobs[2]])
     crashed = results[jobs[3]]
     assert type(crashed) is JobFailed and "WorkerCrashedError" in str(crashed)
-    assert "crashing-policy seed 0" in str(crashed)
+    assert "worker-crashing-policy seed 0" in str(crashed)
     assert len(results[healthy].episodes) == 1
+
+
+def test_a_module_class_algorithm_resolves_on_ray_as_in_this_process(executor):
+    """--algo module:Class names its class itself: a Ray worker, which shares no registry
+    with the driver, imports it and gives the local records (suite.plugins)."""
+    job = Job("nav2d", "algos.random_policy:RandomPolicy", 0, episodes=1)
+    local = dict(LocalExecutor(workers=1).run([job], lambda *event: None))
+    remote = dict(executor.run([job], lambda *event: None))
+    assert remote[job].episodes == local[job].episodes and len(local[job].episodes) == 1
+    assert "algos.random_policy:RandomPolicy" not in ALGORITHMS.ids()  # looked up, not listed
 
 
 def test_an_existing_ray_instance_is_used_and_left_running(executor):

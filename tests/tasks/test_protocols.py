@@ -22,6 +22,7 @@ EXPECTED = {
     "hard": (["nav2d-hard"], ["ds-ahp-sac", "sac", "ppo-lag", "sac-lag", *PLANNERS], [0, 1, 2]),
     "point-goal": (["point-goal1"], MAIN_ALGORITHMS, [0, 1, 2]),
     "bullet": (["bullet-nav"], MAIN_ALGORITHMS + PLANNERS, [0, 1, 2, 3, 4]),
+    "planners": (["nav2d"], PLANNERS, [0, 1, 2, 3, 4]),
 }
 
 
@@ -84,7 +85,10 @@ def test_protocol_expands_to_its_grid(protocol_id):
     ]
     assert [(job.task, Entry(job.algorithm, job.variant).label, job.seed) for job in jobs] == expected
     assert all(job.episodes is None and job.overrides == () for job in jobs)  # the task's budget
-    assert protocol.reference == Entry("ds-ahp-sac")
+    # The study's method is every board's reference; the planners' board measures them
+    # against the planner that reads the layout.
+    expected_reference = "reference-planner" if protocol_id == "planners" else "ds-ahp-sac"
+    assert protocol.reference == Entry(expected_reference)
     for job in jobs:
         resolve(job)  # every id, variant and config resolves
 
