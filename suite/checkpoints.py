@@ -42,9 +42,7 @@ class CheckpointDir:
         self.directory = Path(directory)
 
     def path(self, key: RunKey) -> Path:
-        digest = hashlib.sha256(repr(dataclasses.astuple(key)).encode()).hexdigest()[:16]
-        variant = "" if key.variant == "default" else f"_{key.variant}"
-        return self.directory / f"{key.task}_{key.algorithm}{variant}_s{key.seed}_{digest}.pt"
+        return self.directory / f"{key.file_stem()}.pt"
 
     def save(
         self, key: RunKey, code_version: str, algorithm_state: dict[str, Any], state: TrainState

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -66,10 +65,7 @@ class PolicyDir:
         self.directory = Path(directory)
 
     def path(self, key: RunKey) -> Path:
-        digest = hashlib.sha256(repr(dataclasses.astuple(key)).encode()).hexdigest()[:16]
-        variant = "" if key.variant == "default" else f"_{key.variant}"
-        task, algorithm = (_file_part(name) for name in (key.task, key.algorithm))
-        return self.directory / f"{task}_{algorithm}{variant}_s{key.seed}_{digest}.pt"
+        return self.directory / f"{key.file_stem()}.pt"
 
     def save(self, key: RunKey, code_version: str, state: dict[str, Any]) -> Path:
         import torch
@@ -164,11 +160,6 @@ def load_run_policy(run: RunRow, state: dict[str, Any]) -> Algorithm:
         raise SuiteError(f"{unsaved_reason(run.key.algorithm)}; its policy cannot be loaded")
     policy.load_policy_state(copy.deepcopy(state))
     return policy
-
-
-def _file_part(name: str) -> str:
-    """An id as a piece of a file name: a reference's ':' and '/' become '-'."""
-    return name.replace(":", "-").replace("/", "-")
 
 
 def _tuples(value: Any) -> Any:

@@ -19,13 +19,14 @@ so an interrupted job leaves a ``running`` row and no episodes: the next
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
 import sqlite3
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from pathlib import Path
 from typing import Any, Self
 
@@ -112,6 +113,15 @@ class RunKey:
     variant: str
     config_hash: str
     seed: int
+
+    def file_stem(self) -> str:
+        """The key as a file name, for the files kept per run (checkpoints, policies):
+        readable ids (a reference's ':' and '/' as '-') and a digest of the whole key."""
+        digest = hashlib.sha256(repr(astuple(self)).encode()).hexdigest()[:16]
+        task, algorithm = (name.replace(":", "-").replace("/", "-")
+                           for name in (self.task, self.algorithm))
+        variant = "" if self.variant == "default" else f"_{self.variant}"
+        return f"{task}_{algorithm}{variant}_s{self.seed}_{digest}"
 
 
 @dataclass(frozen=True)
