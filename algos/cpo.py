@@ -403,6 +403,7 @@ class CPO:
                 config.actor_hidden,
                 config.activation,
                 config.log_std_init,
+                twice_differentiable=True,  # the Fisher-vector products
             )
             self.value_reward = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
             self.value_cost = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)

@@ -52,6 +52,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from algos.common.mlp_node import SUPPORTED, mlp_apply
 from algos.common.networks import (
     ACTIVATIONS,
     LOG_STD_MAX,
@@ -257,8 +258,26 @@ class BatchedMLP(nn.Module):
             None if output_activation is None else activation_function(output_activation)
         )
 
+    def layer_activations(self) -> tuple[str | None, ...] | None:
+        """Each layer's activation (None: linear) where :func:`mlp_apply` can run them all,
+        else None."""
+        hidden, output = self.activation, self.output_activation
+        if hidden not in SUPPORTED or (output is not None and output not in SUPPORTED):
+            return None
+        return (hidden,) * (len(self.layers) - 1) + (output,)
+
+    def weights(self) -> list[torch.Tensor]:
+        return [layer.weight for layer in self.layers]
+
+    def biases(self) -> list[torch.Tensor]:
+        return [layer.bias for layer in self.layers]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(M, B, in_dim) -> (M, B, out_dim)."""
+        """(M, B, in_dim) -> (M, B, out_dim): one autograd node where the activations
+        allow (:mod:`algos.common.mlp_node`, the same numbers), else layer by layer."""
+        activations = self.layer_activations()
+        if activations is not None:
+            return mlp_apply(x, self.weights(), self.biases(), activations)
         last = len(self.layers) - 1
         for index, layer in enumerate(self.layers):
             x = batched_affine(x, layer.weight, layer.bias)  # (M, B, sizes[index + 1])
@@ -378,8 +397,15 @@ class BatchedSquashedGaussianActor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The pre-tanh mean and the clamped log-std, both (K, B, act_dim)."""
-        features = obs if self.trunk is None else self.trunk(obs)  # (K, B, hidden[-1])
-        heads = batched_affine(features, self.head.weight, self.head.bias)  # (K, B, 2 act_dim)
+        activations = None if self.trunk is None else self.trunk.layer_activations()
+        if activations is not None:  # trunk and heads as one autograd node
+            heads = mlp_apply(
+                obs, [*self.trunk.weights(), self.head.weight],
+                [*self.trunk.biases(), self.head.bias], (*activations, None),
+            )  # (K, B, 2 act_dim)
+        else:
+            features = obs if self.trunk is None else self.trunk(obs)  # (K, B, hidden[-1])
+            heads = batched_affine(features, self.head.weight, self.head.bias)
         mean, log_std = heads.split(self.act_dim, dim=-1)  # (K, B, act_dim) each
         return mean, log_std.clamp(self.log_std_min, self.log_std_max)
 

@@ -117,11 +117,51 @@ class FlatParameters:
                                    "group with FlatParameters.zero_grad(), not set_to_none")
 
 
-def flat_adam(*groups: tuple[FlatParameters, float], **settings) -> torch.optim.Adam:
+class FlatAdam(torch.optim.Adam):
+    """torch's fused Adam whose ``step`` calls the fused kernel itself once every group has
+    its state: the kernel ``Optimizer.step`` ends in, with the same arguments, after the
+    same step-count increment, so the same numbers (tested), without the hooks, device
+    grouping and checks around it (about 130 us a call, three calls per SAC step, where
+    the kernel takes 15). The first step, and any setting the direct call does not cover
+    (amsgrad, maximize, decoupled weight decay, a tensor learning rate), go through
+    ``torch.optim.Adam.step``; so do state dicts, which are Adam's."""
+
+    def step(self, closure=None):
+        if closure is not None or not self._direct_step():
+            return super().step(closure)
+        return None
+
+    @torch.no_grad()
+    def _direct_step(self) -> bool:
+        calls = []
+        for group in self.param_groups:
+            if (group["amsgrad"] or group["maximize"] or group.get("decoupled_weight_decay")
+                    or isinstance(group["lr"], torch.Tensor) or not group.get("fused")):
+                return False
+            params = [parameter for parameter in group["params"] if parameter.grad is not None]
+            states = [self.state.get(parameter) for parameter in params]
+            if not all(states):  # Adam.step initialises the state
+                return False
+            calls.append((group, params, states))
+        for group, params, states in calls:
+            steps = [state["step"] for state in states]
+            torch._foreach_add_(steps, 1)
+            beta1, beta2 = group["betas"]
+            torch._fused_adam_(
+                params, [parameter.grad for parameter in params],
+                [state["exp_avg"] for state in states], [state["exp_avg_sq"] for state in states],
+                [], steps, amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2,
+                weight_decay=group["weight_decay"], eps=group["eps"], maximize=False,
+                grad_scale=None, found_inf=None,
+            )
+        return True
+
+
+def flat_adam(*groups: tuple[FlatParameters, float], **settings) -> FlatAdam:
     """torch's fused Adam over flat groups, each ``(group, learning rate)``: one kernel call
     per group and step. Adam is elementwise, so over stacked members it is K
     independent Adams (its step count is shared: all members step together)."""
-    return torch.optim.Adam(
+    return FlatAdam(
         [{"params": [group.parameter], "lr": lr} for group, lr in groups], fused=True, **settings
     )
 

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from algos.common.mlp_node import mlp_apply
 from algos.common.products import linear
 from suite.errors import SuiteError
 
@@ -83,17 +84,57 @@ class Linear(nn.Linear):
         return linear(x, self.weight, self.bias)
 
 
+class MLP(nn.Sequential):
+    """The layers of :func:`mlp` (an ``nn.Sequential``: same modules, same state dict) whose
+    forward, where every activation is ReLU or tanh, is one autograd node
+    (:mod:`algos.common.mlp_node`: the same numbers, less overhead). That node
+    differentiates once: a network that is differentiated twice (CPO's policy, for
+    its Fisher-vector products) is built with ``mlp(..., once_differentiable=False)``."""
+
+    def __init__(self, *layers: nn.Module) -> None:
+        super().__init__(*layers)
+        self._fused = _fused_layout(layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self._fused is None or x.dim() != 2:
+            return super().forward(x)
+        linears, activations = self._fused
+        return mlp_apply(
+            x, [layer.weight for layer in linears], [layer.bias for layer in linears],
+            activations, transposed=True,
+        )
+
+
+def _fused_layout(layers) -> tuple[list[Linear], tuple[str | None, ...]] | None:
+    """(the Linear layers, each one's activation) if the node can run ``layers``, else None."""
+    names = {nn.ReLU: "relu", nn.Tanh: "tanh"}
+    linears: list[Linear] = []
+    activations: list[str | None] = []
+    for layer in layers:
+        if type(layer) is Linear and layer.bias is not None:
+            linears.append(layer)
+            activations.append(None)
+        elif type(layer) in names and activations and activations[-1] is None:
+            activations[-1] = names[type(layer)]
+        else:
+            return None
+    return (linears, tuple(activations)) if linears else None
+
+
 def mlp(
     in_dim: int,
     hidden: Sequence[int],
     out_dim: int,
     activation: Activation = "relu",
     output_activation: Activation | None = None,
+    *,
+    once_differentiable: bool = True,
 ) -> nn.Sequential:
     """Linear layers ``in_dim -> hidden[0] -> ... -> out_dim`` with ``activation`` between them.
 
     ``activation`` is a name from :data:`ACTIVATIONS` or a module factory
     (``nn.ReLU``). The output layer is linear unless ``output_activation`` is given.
+    An :class:`MLP` (one autograd node) unless ``once_differentiable`` is False.
     """
     make_activation = _activation_factory(activation)
     sizes = [int(in_dim), *(int(width) for width in hidden), int(out_dim)]
@@ -104,7 +145,7 @@ def mlp(
             layers.append(make_activation())
     if output_activation is not None:
         layers.append(_activation_factory(output_activation)())
-    return nn.Sequential(*layers)
+    return MLP(*layers) if once_differentiable else nn.Sequential(*layers)
 
 
 def tanh_log_abs_det_jacobian(pre_tanh: torch.Tensor) -> torch.Tensor:

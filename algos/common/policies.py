@@ -108,9 +108,17 @@ class GaussianPolicy(nn.Module):
         hidden: Sequence[int] = (128, 128),
         activation: Activation = "tanh",
         log_std_init: float = DEFAULT_LOG_STD_INIT,
+        *,
+        twice_differentiable: bool = False,
     ) -> None:
+        """``twice_differentiable``: the mean network as per-layer autograd nodes, for
+        second derivatives (CPO's Fisher-vector products); else one node (the same
+        numbers, faster)."""
         super().__init__()
-        self.mean_network = mlp(obs_dim, tuple(hidden), act_dim, activation)
+        self.mean_network = mlp(
+            obs_dim, tuple(hidden), act_dim, activation,
+            once_differentiable=not twice_differentiable,
+        )
         orthogonal_init(self.mean_network, output_gain=0.01)
         self.log_std = nn.Parameter(torch.full((int(act_dim),), float(log_std_init)))
         self.act_dim = int(act_dim)
