@@ -59,6 +59,7 @@ import gymnasium as gym
 import numpy as np
 
 from envs.bullet_world import BulletPhysicsParams, BulletWorld
+from envs.episode_replay import EpisodeReplay, ReplayablePickle
 from envs.errors import EnvConfigError
 from envs.geometry import ray_directions
 from envs.horizon import SelfTruncatingSpec
@@ -84,7 +85,7 @@ from envs.params import params_from_kwargs
 MODES = ("kinematic", "dynamic")
 
 
-class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
+class BulletSafeNavEnv(ReplayablePickle, SelfTruncatingSpec, gym.Env):
     """SafeNav2D in PyBullet (SPEC 2.3) as a ``gymnasium.Env``; see the module docstring.
 
     Build with ``BulletSafeNavEnv(mode="kinematic" | "dynamic", params=...,
@@ -94,6 +95,13 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
     ``physics`` a ``BulletPhysicsParams`` or a dict of its fields. The env
     truncates itself after ``max_episode_steps``. ``reset`` takes the options
     of ``SafeNav2DEnv`` (``layout``, ``pose``).
+
+    It pickles mid-episode (``envs.episode_replay``: rebuilt and its episode
+    replayed), so seed batches of it checkpoint. For that an episode must not
+    depend on the ones before it: every reset of the dynamic world restores
+    the engine state saved when it was built (contact points and their warm
+    start included, which would otherwise carry over); the kinematic world
+    holds no state but the poses a reset sets.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -117,6 +125,9 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
         self.physics = params_from_kwargs(BulletPhysicsParams, physics or {})
         self.mode = mode
         self.render_mode = render_mode
+        self._arguments = {"mode": mode, "params": self.params, "physics": asdict(self.physics),
+                           "render_mode": render_mode}
+        self._replay = EpisodeReplay()
         self.observation_space = observation_space(self.params)
         self.action_space = action_space()
         self._layout: Layout | None = None
@@ -124,14 +135,17 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
         self._centers: np.ndarray | None = None  # (1, K, 2) the layout's discs, for the push-back
         self._inflated_radii: np.ndarray | None = None  # (1, K) radius + vehicle radius
         self._world: BulletWorld | None = None  # built last: nothing above can leave it open
-        self._world = BulletWorld(
+        self._world = self._build_world()
+
+    def _build_world(self) -> BulletWorld:
+        return BulletWorld(
             world_size=self.params.world_size,
             num_obstacles=self.params.num_obstacles,
             vehicle_radius=self.params.vehicle_radius,
             lidar_range=self.params.lidar_range,
             dt=self.params.dt,
             physics=self.physics,
-            dynamic=mode == "dynamic",
+            dynamic=self.mode == "dynamic",
         )
 
     # ------------------------------------------------------------------ state
@@ -163,6 +177,9 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         world = self.bullet_world
+        self._replay.begin(seed, None if seed is not None else self.replay_generators(), options)
+        if self.mode == "dynamic":  # nothing of the last episode carries over
+            world.restore_fresh_state()
         layout, x, y, heading = reset_layout(self.np_random, options, self.params)
         self._layout = layout
         self._centers = layout.obstacle_centers[None]
@@ -183,6 +200,7 @@ class BulletSafeNavEnv(SelfTruncatingSpec, gym.Env):
             raise gym.error.ResetNeeded("call reset() before step()")
         self.bullet_world  # noqa: B018  # a closed env says so, not a Bullet error
         action_0, action_1 = action_pair(action)
+        self._replay.record(action)
         # SPEC 2.1 mapping, as SafeNav2D's step_vehicle.
         action_0, action_1 = min(max(action_0, -1.0), 1.0), min(max(action_1, -1.0), 1.0)
         speed_fraction = (action_0 + 1.0) * 0.5

@@ -268,6 +268,9 @@ class BulletWorld:
         if dynamic:
             self._build_ground()
             self.vehicle, self.wheel_joints = self._build_dynamic_vehicle(vehicle_radius)
+            # The engine as built, contact points included (Bullet's saveState keeps
+            # them): restore_fresh_state() puts it back at each reset.
+            self._fresh_state = bullet.saveState(**options)
         else:
             self.vehicle, self.wheel_joints = self._build_kinematic_vehicle(vehicle_radius), ()
 
@@ -397,6 +400,12 @@ class BulletWorld:
             bullet.unsupportedChangeScaling(body, (radius, radius, 1.0), **options)
             # After the scaling: the pose reset also refreshes the body's bounding box.
             bullet.resetBasePositionAndOrientation(body, (x, y, half_height), IDENTITY, **options)
+
+    def restore_fresh_state(self) -> None:
+        """Dynamic world: the engine state saved when it was built (poses, velocities,
+        contact points and their warm-start impulses), so that nothing of an episode
+        carries into the next (their resets then place the bodies)."""
+        self._bullet.restoreState(stateId=self._fresh_state, **self._options)
 
     def place_vehicle(self, x: float, y: float, heading: float) -> None:
         """Put the vehicle at a pose; in dynamic mode also at rest, with its wheels still."""

@@ -31,6 +31,10 @@ the reward). What it exposes:
   TimeLimit truncate: at 1000 by default, at N with ``gym.make(id,
   max_episode_steps=N)``, any N (Safety-Gymnasium's own 1000-step cut is
   lifted either way);
+- pickling mid-episode (``envs.episode_replay``): the env is rebuilt and its
+  episode replayed (Safety-Gymnasium builds its MuJoCo world afresh at every
+  reset, so an episode does not depend on the ones before it), so seed batches
+  of it checkpoint;
 - ``render_mode="rgb_array"``: an offscreen frame (height, width, 3) uint8 from
   MuJoCo's own renderer, headless through EGL (``MUJOCO_GL=egl`` unless set),
   seen from ``camera_name`` (default ``fixedfar``, the far view over the arena;
@@ -69,6 +73,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from envs.episode_replay import EpisodeReplay, ReplayablePickle
 from envs.errors import EnvConfigError, MissingEngineError
 
 DEFAULT_TASK_ID = "SafetyPointGoal1-v0"
@@ -288,7 +293,7 @@ class _OffscreenRenderer:
             self._gl = None
 
 
-class SafetyGymEnv(gym.Env):
+class SafetyGymEnv(ReplayablePickle, gym.Env):
     """A Safety-Gymnasium task with the suite's Gymnasium API (see the module docstring)."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 30}
@@ -334,6 +339,10 @@ class SafetyGymEnv(gym.Env):
         self._env.task.num_steps = sys.maxsize if max_episode_steps is None else max_episode_steps
         self.task_id = task_id
         self.max_episode_steps = max_episode_steps
+        self._arguments = {"task_id": task_id, "max_episode_steps": max_episode_steps,
+                           "render_mode": render_mode, "width": width, "height": height,
+                           "camera_name": camera_name}
+        self._replay = EpisodeReplay()
         self.render_mode = render_mode
         self._render_size = (width, height)
         self._camera_name = camera_name
@@ -366,6 +375,7 @@ class SafetyGymEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
+        self._replay.begin(seed, None if seed is not None else self.get_rng_state(), options)
         if seed is not None:
             layout_seed = seed  # the same layout as a raw Safety-Gymnasium env reset with it
         elif not self._layout_seeded:
@@ -381,6 +391,7 @@ class SafetyGymEnv(gym.Env):
         return observation.astype(np.float32), {"layout": layout}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self._replay.record(action)
         observation, reward, cost, terminated, truncated, inner_info = self._env.step(
             np.asarray(action)
         )
@@ -422,6 +433,12 @@ class SafetyGymEnv(gym.Env):
                        float(cached)],
             "layout_seeded": self._layout_seeded,
         }
+
+    def replay_generators(self) -> dict[str, Any]:
+        return self.get_rng_state()
+
+    def set_replay_generators(self, state: dict[str, Any]) -> None:
+        self.set_rng_state(state)
 
     def set_rng_state(self, state: dict[str, Any]) -> None:
         self.np_random.bit_generator.state = state["np_random"]

@@ -125,6 +125,8 @@ def build_protocol_leaderboard(
     ]
     if protocol.budgets:
         intro.append(_budgets_intro(protocol))
+    if protocol.settings_note:
+        intro.append(protocol.settings_note)
     return _write(
         Path(out_dir),
         f"Protocol {protocol.id}",

@@ -128,7 +128,8 @@ def seed_batched_algorithms() -> list[str]:
 @functools.cache
 def env_snapshots_supported(task_id: str) -> bool:
     """Whether the task's env pickles mid-episode, so a batch of it can checkpoint
-    (SafeNav2D does; PyBullet and MuJoCo worlds hold native handles and do not)."""
+    (every built-in env does: the PyBullet and MuJoCo ones as their episode's replay,
+    ``envs.episode_replay``; a plugin's env may not)."""
     env = make_env(TASKS.get(task_id))
     try:
         env.reset(seed=0)

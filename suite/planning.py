@@ -6,7 +6,7 @@ Jobs that differ only in their seed, of an algorithm with a seed-batched class
 process and one core for K seeds, in well under K times one seed's time.
 Where that would leave cores idle (fewer units than workers), the largest
 batches are split until every worker has a unit. Tasks whose env cannot be
-pickled are not batched while checkpoints are on (a batch checkpoints
+pickled (a plugin's; every built-in env pickles) are not batched while checkpoints are on (a batch checkpoints
 mid-episode, so it saves its envs; see :mod:`suite.batched`). Jobs whose
 checkpoint is a seed batch's (an interrupted grid) form that batch again, so
 it resumes.

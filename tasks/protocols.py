@@ -74,6 +74,9 @@ class ProtocolSpec:
     budgets: tuple[Budgets, ...] = ()
     fixed_entries: tuple[Entry, ...] = ()
     headline_seeds: tuple[int, ...] = ()
+    # Where a published reference exists: how this protocol's settings differ from the
+    # common published ones (shown on its board, so nobody compares across settings).
+    settings_note: str = ""
 
     def __post_init__(self) -> None:
         if self.reference not in self.entries:
@@ -226,6 +229,36 @@ BULLET = ProtocolSpec(
     description="the PyBullet world (kinematic vehicle): as main, 5 seeds, 500 episodes",
     claims=SAFER_THAN_BASELINES,
 )
+BULLET_DYNAMIC = ProtocolSpec(
+    id="bullet-dynamic",
+    tasks=("bullet-nav-dynamic",),
+    entries=MAIN_ENTRIES,
+    seeds=THREE_SEEDS,
+    reference=DS_AHP_SAC,
+    description="the PyBullet world with a physical differential-drive vehicle (wheel motors, "
+    "contacts that stop it): as main, 3 seeds, 500 episodes",
+    claims=SAFER_THAN_BASELINES,
+)
+# SafetyPointGoal1 at its standard setting: 1000-step episodes, episode cost <= 25;
+# 300 episodes = 3 x 10^5 env steps per run (issue 15).
+POINT_GOAL_STANDARD = ProtocolSpec(
+    id="point-goal-standard",
+    tasks=("point-goal1-full",),
+    entries=_entries("ds-ahp-sac", "sac", "sac-lag", "ppo-lag", "ppo-lag/pid", "cpo"),
+    seeds=THREE_SEEDS,
+    reference=DS_AHP_SAC,
+    episodes=300,
+    description="SafetyPointGoal1 (MuJoCo) at the standard setting: 1000-step episodes, "
+    "budget 25 per episode, 300 episodes (3 x 10^5 env steps) per run, 3 seeds, metrics "
+    "over the last 100 episodes",
+    claims=SAFER_WITHOUT_SUCCESS,
+    settings_note="Against the published SafetyPointGoal1-v0 results (Safety-Gymnasium's and "
+    "OmniSafe's benchmarks): the same episode length (1000 steps) and cost limit (25 per "
+    "episode), but 3 x 10^5 env steps per run where those train off-policy methods for about "
+    "10^6 and on-policy ones for about 10^7, with their own network sizes and "
+    "normalisations. The numbers here are therefore early-training figures, not comparable "
+    "with the published curves' end points.",
+)
 # The classical planners alone (issue 16): what a method that learns nothing reaches on
 # the reference task, with the grid-search reference planner as the yardstick. Their
 # rows are also on main, hard, bullet and budget, beside the learners.
@@ -277,4 +310,5 @@ BUDGET = ProtocolSpec(
     "references",
 )
 
-PROTOCOLS = (MAIN, ABLATION, LAMBDA, MATRIX, HARD, POINT_GOAL, BULLET, PLANNERS, BUDGET)
+PROTOCOLS = (MAIN, ABLATION, LAMBDA, MATRIX, HARD, POINT_GOAL, BULLET, BULLET_DYNAMIC,
+             POINT_GOAL_STANDARD, PLANNERS, BUDGET)

@@ -26,7 +26,8 @@ from tests.tiny import TINY
 
 
 class UnpicklableEnv(gym.Wrapper):
-    """nav2d holding a lambda: like a PyBullet or MuJoCo world, it cannot be pickled."""
+    """nav2d holding a lambda: like a plugin's env holding a native handle, it cannot be
+    pickled."""
 
     metadata: ClassVar[dict] = {"render_modes": []}
 

@@ -22,6 +22,9 @@ EXPECTED = {
     "hard": (["nav2d-hard"], ["ds-ahp-sac", "sac", "ppo-lag", "sac-lag", *PLANNERS], [0, 1, 2]),
     "point-goal": (["point-goal1"], MAIN_ALGORITHMS, [0, 1, 2]),
     "bullet": (["bullet-nav"], MAIN_ALGORITHMS + PLANNERS, [0, 1, 2, 3, 4]),
+    "bullet-dynamic": (["bullet-nav-dynamic"], MAIN_ALGORITHMS, [0, 1, 2]),
+    "point-goal-standard": (["point-goal1-full"], ["ds-ahp-sac", "sac", "sac-lag", "ppo-lag",
+                                                   "ppo-lag/pid", "cpo"], [0, 1, 2]),
     "planners": (["nav2d"], PLANNERS, [0, 1, 2, 3, 4]),
 }
 
@@ -38,6 +41,14 @@ FIXED_ENTRIES = [
     "sac", "ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
     "ds-ahp-sac/lam-max-0.9", *PLANNERS,
 ]
+
+
+def test_the_standard_point_goal_protocol_is_3e5_steps_and_says_how_it_differs():
+    protocol = PROTOCOLS.get("point-goal-standard")
+    job = resolve(protocol.jobs()[0])
+    assert protocol.episodes * job.task.max_episode_steps == 300_000
+    assert (job.task.cost_limit, job.task.cost_limit_per) == (25.0, "episode")
+    assert "10^7" in protocol.settings_note and "1000 steps" in protocol.settings_note
 
 
 def test_budget_protocol_runs_each_entry_at_each_budget_and_the_fixed_ones_once():
@@ -84,7 +95,8 @@ def test_protocol_expands_to_its_grid(protocol_id):
         (task, label, seed) for task in tasks for label in labels for seed in seeds
     ]
     assert [(job.task, Entry(job.algorithm, job.variant).label, job.seed) for job in jobs] == expected
-    assert all(job.episodes is None and job.overrides == () for job in jobs)  # the task's budget
+    # The task's budget, or the protocol's own episodes
+    assert all(job.episodes == protocol.episodes and job.overrides == () for job in jobs)
     # The study's method is every board's reference; the planners' board measures them
     # against the planner that reads the layout.
     expected_reference = "reference-planner" if protocol_id == "planners" else "ds-ahp-sac"
