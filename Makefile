@@ -7,7 +7,7 @@ DB ?= results/suite.db
 OUT ?= results/leaderboard
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-all test-other-kernels bench clean
+.PHONY: setup run test test-all test-other-kernels bench boards clean
 
 setup: $(STAMP)
 
@@ -45,6 +45,17 @@ test-other-kernels: $(STAMP)
 # with the one-question scripts (python -m suite.bench.NAME): docs/benchmarks.md.
 bench: $(STAMP)
 	$(BIN)/suite bench
+
+# Every committed board from scratch: every protocol's grid as one (each job once) into
+# $(BOARDS_DB), then every board into leaderboard/results/ (the protocols' boards, the
+# all-runs board, the cross-engine view). Resumable: run it again after an interrupt, and
+# finished runs are kept, interrupted ones resume from their checkpoints. The progress
+# line gives the whole grid's ETA. Many hours on 2 cores (the closing notes of issues 14
+# and 15 give the measured wall times).
+BOARDS_DB ?= results/boards.db
+boards: $(STAMP)
+	$(BIN)/suite run --protocol all --db $(BOARDS_DB)
+	$(BIN)/suite leaderboard --protocol all --db $(BOARDS_DB) --out leaderboard/results
 
 clean:
 	rm -rf $(VENV) results

@@ -9,6 +9,8 @@
     suite status [--protocol main] [--db PATH]
     suite leaderboard [--protocol main] [--db PATH] [--out DIR] [--cost-limit D]
     suite leaderboard --records DIR/records.db.xz [--out DIR]
+    suite leaderboard --cross-engine [--db PATH] [--out DIR]
+    suite run --protocol all; suite leaderboard --protocol all --out leaderboard/results
     suite bench [--quick] [--only envs,algos,train,batch,floor,numerics] [--out DIR]
     suite render --db PATH (--run ID | --task T --algo A [--seed S]) [--episodes N] [--out F.gif]
 
@@ -31,6 +33,8 @@ from suite.errors import SuiteError, user_errors
 
 DEFAULT_DB = "results/suite.db"
 DEFAULT_OUT = "results/leaderboard"
+# `--protocol all`: every protocol's jobs as one grid (each job once), and every board.
+ALL_PROTOCOLS = "all"
 # Seeds trained together by default (suite.planning); SPEC 5's protocols have at most 5.
 DEFAULT_SEED_BATCH = 8
 DEFAULT_CHECKPOINT_EVERY = 50  # episodes: a 500-episode run loses at most a tenth when killed
@@ -128,6 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
     board.add_argument("--cost-limit", metavar="D",
                        help="only the rows held to the per-episode cost budget D (a budget "
                        "protocol: only that budget's tables)")
+    board.add_argument("--cross-engine", action="store_true",
+                       help="the same methods on the NumPy, PyBullet and MuJoCo tasks side by "
+                       "side, each at its own budget (default --out "
+                       f"{DEFAULT_OUT}/cross-engine)")
 
     bench = commands.add_parser(
         "bench", help="env, update and training throughput, as ratios to a baseline in the run")
@@ -150,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_selection(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
-    parser.add_argument("--protocol", help="a named grid of SPEC 5 (see `suite list`)")
+    parser.add_argument("--protocol", help="a named grid of SPEC 5 (see `suite list`), or "
+                        f"{ALL_PROTOCOLS!r}: every protocol's jobs as one grid")
     parser.add_argument("--task", help="task id(s), comma-separated (see `suite list`), or "
                         "module:SPEC, a TaskSpec of your own")
     parser.add_argument("--algo", help="algorithm id(s), comma-separated, or module:Class, an "
@@ -171,7 +180,7 @@ def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
     """(title, jobs) named by --protocol or by --task/--algo; [] when nothing is named
     and that is allowed (`suite status`)."""
     from suite.jobs import Job, check_cost_limit
-    from suite.registry import PROTOCOLS, TASKS
+    from suite.registry import TASKS
 
     overrides = parse_overrides(args.set)
     cost_limit = None if args.cost_limit is None else check_cost_limit(args.cost_limit)
@@ -179,7 +188,7 @@ def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
     if args.protocol:
         if args.task or args.algo:
             raise SuiteError("--protocol names its own tasks and algorithms; drop --task/--algo")
-        protocol = PROTOCOLS.get(args.protocol)
+        protocols = named_protocols(args.protocol)
         jobs = [
             replace(
                 job,
@@ -187,10 +196,15 @@ def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
                 episodes=args.episodes or job.episodes,
                 cost_limit=job.cost_limit if cost_limit is None else cost_limit,
             )
+            for protocol in protocols
             for job in protocol.jobs()
             if explicit_seeds is None or job.seed in explicit_seeds
         ]
-        return f"protocol {protocol.id}", jobs
+        # Protocols share runs (main's sac is budget's fixed sac, ...): each job once.
+        jobs = list(dict.fromkeys(jobs))
+        title = ("every protocol" if args.protocol == ALL_PROTOCOLS
+                 else f"protocol {protocols[0].id}")
+        return title, jobs
     if not (args.task and args.algo):
         if args.task or args.algo or args.selection_required:
             raise SuiteError("name a grid: --protocol P, or --task T --algo A (see `suite list`)")
@@ -226,8 +240,19 @@ def command_list() -> None:
             if entry.variants:
                 print(f"  {'':<14} variants: {', '.join(entry.variant_names())}")
     print("\nProtocols (suite run --protocol P):")
+    every = set()
     for protocol in PROTOCOLS:
-        print(f"  {protocol.id:<14} {len(protocol.jobs()):>3} jobs  {protocol.description}")
+        every.update(protocol.jobs())
+        print(f"  {protocol.id:<20} {len(protocol.jobs()):>3} jobs  {protocol.description}")
+    print(f"  {ALL_PROTOCOLS:<20} {len(every):>3} jobs  every protocol above as one grid (a job "
+          "two protocols share runs once); `suite leaderboard --protocol all` writes every board")
+
+
+def named_protocols(name: str) -> list:
+    """The protocol named ``name``, or every protocol for ``all``."""
+    from suite.registry import PROTOCOLS
+
+    return list(PROTOCOLS) if name == ALL_PROTOCOLS else [PROTOCOLS.get(name)]
 
 
 def command_run(args: argparse.Namespace) -> int:
@@ -394,12 +419,13 @@ def command_leaderboard(args: argparse.Namespace) -> int:
     from suite.jobs import check_cost_limit
     from suite.registry import PROTOCOLS, TASKS
 
+    if args.cross_engine:
+        return _cross_engine_leaderboard(args)
     if args.records is not None:
         return _rebuild_leaderboard(args)
-    paths = args.db or [DEFAULT_DB]
-    for path in paths:
-        if not Path(path).exists():
-            raise SuiteError(f"no results database at {path!r}; run `suite run` first or pass --db")
+    paths = _database_paths(args)
+    if args.protocol == ALL_PROTOCOLS:
+        return _every_board(args, paths)
     protocol = PROTOCOLS.get(args.protocol) if args.protocol else None
     if protocol is not None and args.task:
         raise SuiteError("--protocol names its own tasks; drop --task")
@@ -417,6 +443,71 @@ def command_leaderboard(args: argparse.Namespace) -> int:
             files = build_leaderboard(stores, out, tasks, cost_limit=cost_limit)
     print(files.text)
     print(f"wrote {files.markdown}, {files.csv}, {files.html}, {files.records}"
+          + "".join(f", {path}" for path in files.plots))
+    return 0
+
+
+def _every_board(args: argparse.Namespace, paths: list[str]) -> int:
+    """`suite leaderboard --protocol all`: each protocol's board that has runs into
+    OUT/P, the all-runs board into OUT and the cross-engine view into OUT/cross-engine
+    (the committed boards' layout, with OUT = leaderboard/results)."""
+    from leaderboard.build import build_leaderboard, build_protocol_leaderboard
+    from leaderboard.cross_engine import build_cross_engine_board
+    from leaderboard.protocol import select_protocol_runs
+    from leaderboard.records import open_store
+    from suite.registry import PROTOCOLS
+
+    given = [flag for flag, value in (("--task", args.task), ("--cost-limit", args.cost_limit))
+             if value]
+    if given:
+        raise SuiteError(f"--protocol all writes every board whole; drop {', '.join(given)}")
+    root = Path(args.out or DEFAULT_OUT)
+    with ExitStack() as stack:
+        stores = [stack.enter_context(open_store(path)) for path in paths]
+        for protocol in PROTOCOLS:
+            selection = select_protocol_runs(stores, protocol, None)
+            if not selection.finished:
+                print(f"protocol {protocol.id}: no runs yet, no board")
+                continue
+            files = build_protocol_leaderboard(stores, protocol, root / protocol.id)
+            print(f"protocol {protocol.id}: {selection.finished} of {selection.total} runs; "
+                  f"wrote {files.html}")
+        files = build_leaderboard(stores, root)
+        print(f"all runs: wrote {files.html}")
+        try:
+            files = build_cross_engine_board(stores, root / "cross-engine")
+            print(f"cross-engine: wrote {files.html}")
+        except SuiteError as error:  # fewer than two engines' tasks have runs
+            print(f"cross-engine: no board ({error})")
+    return 0
+
+
+def _database_paths(args: argparse.Namespace) -> list[str]:
+    paths = args.db or [DEFAULT_DB]
+    for path in paths:
+        if not Path(path).exists():
+            raise SuiteError(f"no results database at {path!r}; run `suite run` first or pass --db")
+    return paths
+
+
+def _cross_engine_leaderboard(args: argparse.Namespace) -> int:
+    """`suite leaderboard --cross-engine`: the same methods across the engines' tasks."""
+    from leaderboard.cross_engine import build_cross_engine_board
+    from leaderboard.records import open_store
+
+    given = [flag for flag, value in (("--protocol", args.protocol), ("--task", args.task),
+                                      ("--records", args.records),
+                                      ("--cost-limit", args.cost_limit)) if value]
+    if given:
+        raise SuiteError(
+            f"--cross-engine reads its own tasks, each at its own budget; drop {', '.join(given)}"
+        )
+    paths = _database_paths(args)
+    with ExitStack() as stack:
+        stores = [stack.enter_context(open_store(path)) for path in paths]
+        files = build_cross_engine_board(stores, args.out or f"{DEFAULT_OUT}/cross-engine")
+    print(files.text)
+    print(f"wrote {files.markdown}, {files.csv}, {files.html}"
           + "".join(f", {path}" for path in files.plots))
     return 0
 
