@@ -35,7 +35,9 @@ ENGINE_TASKS = [
     pytest.param("bullet-nav", marks=needs_bullet),
     pytest.param("bullet-nav-hard", marks=needs_bullet),
     pytest.param("bullet-nav-dynamic", marks=needs_bullet),
-    pytest.param("point-goal1", marks=needs_safety_gym),  # point-goal1-full: the same env
+    # About 25 s (three SAC batches on MuJoCo): in the slow set; the default tests pickle
+    # and replay the same env in tests/envs/test_env_snapshots.py. point-goal1-full: same env.
+    pytest.param("point-goal1", marks=[needs_safety_gym, pytest.mark.slow]),
 ]
 
 
