@@ -165,6 +165,16 @@ def rebuild_leaderboard(
         )
 
 
+def make_out_dir(out_dir: Path) -> None:
+    """Create a board's folder; a SuiteError (one line, exit 2) where that fails."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise SuiteError(
+            f"cannot create the output directory {str(out_dir)!r} ({error}); pass --out"
+        ) from error
+
+
 def _write(
     out_dir: Path,
     title: str,
@@ -175,12 +185,7 @@ def _write(
     *,
     selection: BoardSelection,
 ) -> LeaderboardFiles:
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise SuiteError(
-            f"cannot create the output directory {str(out_dir)!r} ({error}); pass --out"
-        ) from error
+    make_out_dir(out_dir)
     # Bootstrap and Welch once; the Markdown, CSV, HTML and bar charts all read these.
     statistics = row_statistics(rows)
     figures = task_figures(rows, statistics, out_dir)

@@ -40,7 +40,7 @@ from leaderboard.aggregate import (
     entry_label,
     same_budget,
 )
-from leaderboard.build import LeaderboardFiles
+from leaderboard.build import LeaderboardFiles, make_out_dir
 from leaderboard.html import html_page
 from leaderboard.plots import pyplot
 from leaderboard.render import SPURIOUS_FOOTNOTE, SPURIOUS_MARK, TaskSection
@@ -289,12 +289,7 @@ def build_cross_engine_board(
     if len(view.tasks) < 2:
         raise SuiteError(_too_few_tasks(view, stores))
     out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise SuiteError(
-            f"cannot create the output directory {str(out_dir)!r} ({error}); pass --out"
-        ) from error
+    make_out_dir(out_dir)
     title = "Cross-engine view"
     intro = _intro(view)
     sections = cross_engine_sections(view, engine_comparisons(view), rank_agreements(view))

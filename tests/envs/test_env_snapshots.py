@@ -14,20 +14,8 @@ import numpy as np
 import pytest
 
 import envs  # noqa: F401  # registers the ids
-from envs import safety_gym
 from envs.episode_replay import EpisodeReplay, rebuild
-
-try:
-    import pybullet  # noqa: F401
-
-    HAVE_BULLET = True
-except ImportError:
-    HAVE_BULLET = False
-
-needs_bullet = pytest.mark.skipif(not HAVE_BULLET, reason="pybullet is not installed")
-needs_safety_gym = pytest.mark.skipif(
-    not safety_gym.is_available(), reason="Safety-Gymnasium is not installed"
-)
+from tests.engines import needs_bullet, needs_safety_gym
 
 # (env id, short episodes through gym.make so that a few end within the test, marks)
 ENV_IDS = [

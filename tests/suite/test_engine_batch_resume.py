@@ -9,27 +9,16 @@ import dataclasses
 
 import pytest
 
-from envs import safety_gym
 from suite.batched import env_snapshots_supported, train_seed_batched
 from suite.checkpoints import CheckpointDir
 from suite.executors import SeedBatch
 from suite.planning import plan_units
 from suite.registry import TASKS, register_task
 from suite.runner import Job, RunOptions, resolve
+from tests.engines import needs_bullet, needs_safety_gym
+from tests.interrupts import Interrupted, raise_after
 from tests.lockstep import outcome
 from tests.tiny import TINY
-
-try:
-    import pybullet  # noqa: F401
-
-    HAVE_BULLET = True
-except ImportError:
-    HAVE_BULLET = False
-
-needs_bullet = pytest.mark.skipif(not HAVE_BULLET, reason="pybullet is not installed")
-needs_safety_gym = pytest.mark.skipif(
-    not safety_gym.is_available(), reason="Safety-Gymnasium is not installed"
-)
 
 ENGINE_TASKS = [
     pytest.param("bullet-nav", marks=needs_bullet),
@@ -51,10 +40,6 @@ def _short(task_id: str) -> str:
     return short_id
 
 
-class Interrupted(Exception):
-    pass
-
-
 @pytest.mark.parametrize("task_id", ENGINE_TASKS)
 def test_an_engine_batch_resumes_to_the_uninterrupted_result(tmp_path, task_id):
     task = _short(task_id)
@@ -62,15 +47,8 @@ def test_an_engine_batch_resumes_to_the_uninterrupted_result(tmp_path, task_id):
     jobs = [Job(task, "sac", seed, episodes=6, overrides=TINY["sac"]) for seed in (0, 1)]
     uninterrupted = train_seed_batched(jobs)
     options = RunOptions(str(tmp_path), checkpoint_every=1, code_version="test")
-    seen = []
-
-    def die_after_seven(job, record, diagnostics, rate):
-        seen.append(job.seed)
-        if len(seen) == 7:
-            raise Interrupted
-
     with pytest.raises(Interrupted):
-        train_seed_batched(jobs, die_after_seven, options)
+        train_seed_batched(jobs, raise_after(7), options)
     keys = [resolve(job).key for job in jobs]
     assert CheckpointDir(tmp_path).load_batch(keys, "test") is not None
     resumed = train_seed_batched(jobs, None, options)

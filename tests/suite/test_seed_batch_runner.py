@@ -21,6 +21,7 @@ from suite.progress import RunProgress
 from suite.registry import TASKS, register_task
 from suite.runner import Job, RunOptions, resolve
 from suite.store import ResultsStore
+from tests.interrupts import Interrupted, raise_after
 from tests.lockstep import outcome
 from tests.tiny import TINY
 
@@ -133,10 +134,6 @@ def test_a_checkpointed_batch_is_planned_again_whole():
 # -- checkpoints of a batch ------------------------------------------------------------
 
 
-class Interrupted(Exception):
-    pass
-
-
 def test_an_interrupted_batch_resumes_to_the_uninterrupted_result(tmp_path):
     """Three members of different episode lengths, a checkpoint about every 2 episodes
     per member (mid-episode for most of them), killed after 15 episodes in all: the
@@ -145,15 +142,8 @@ def test_an_interrupted_batch_resumes_to_the_uninterrupted_result(tmp_path):
     jobs = _jobs((0, 1, 2), episodes=10)
     uninterrupted = train_seed_batched(jobs)
     options = RunOptions(str(tmp_path), checkpoint_every=2, code_version="test")
-    seen = []
-
-    def die_after_fifteen(job, record, diagnostics, rate):
-        seen.append(job.seed)
-        if len(seen) == 15:
-            raise Interrupted
-
     with pytest.raises(Interrupted):
-        train_seed_batched(jobs, die_after_fifteen, options)
+        train_seed_batched(jobs, raise_after(15), options)
     keys = [resolve(job).key for job in jobs]
     directory = CheckpointDir(tmp_path)
     assert directory.load_batch(keys, "test") is not None
@@ -171,7 +161,7 @@ def test_every_batched_algorithm_resumes_exactly(tmp_path, algorithm):
     uninterrupted = train_seed_batched(jobs)
     options = RunOptions(str(tmp_path), checkpoint_every=2, code_version="test")
     with pytest.raises(Interrupted):
-        train_seed_batched(jobs, _raise_after(11), options)
+        train_seed_batched(jobs, raise_after(11), options)
     assert CheckpointDir(tmp_path).load_batch([resolve(job).key for job in jobs], "test")
     resumed = train_seed_batched(jobs, None, options)
     assert [outcome(result) for result in resumed] == [outcome(r) for r in uninterrupted]
@@ -182,21 +172,10 @@ def test_a_batch_checkpoint_of_another_version_restarts_the_batch(tmp_path):
     jobs = _jobs((0, 1), episodes=4)
     options = RunOptions(str(tmp_path), checkpoint_every=1, code_version="old")
     with pytest.raises(Interrupted):
-        train_seed_batched(jobs, _raise_after(5), options)
+        train_seed_batched(jobs, raise_after(5), options)
     keys = [resolve(job).key for job in jobs]
     assert CheckpointDir(tmp_path).load_batch(keys, "new") is None
     assert not list(tmp_path.glob("*.pt")) and not list(tmp_path.glob("*.json"))
-
-
-def _raise_after(episodes):
-    seen = []
-
-    def on_episode(job, record, diagnostics, rate):
-        seen.append(job)
-        if len(seen) == episodes:
-            raise Interrupted
-
-    return on_episode
 
 
 def test_a_batch_of_an_unpicklable_env_refuses_checkpoints():
