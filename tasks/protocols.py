@@ -244,7 +244,9 @@ BULLET_DYNAMIC = ProtocolSpec(
 POINT_GOAL_STANDARD = ProtocolSpec(
     id="point-goal-standard",
     tasks=("point-goal1-full",),
-    entries=_entries("ds-ahp-sac", "sac", "sac-lag", "ppo-lag", "ppo-lag/pid", "cpo"),
+    # CVPO too: it trains at about 110 env steps/s (suite bench, nav2d), so a batch of its
+    # 3 seeds of 3 x 10^5 steps is an estimated 2 h here, within one session's grid.
+    entries=_entries("ds-ahp-sac", "sac", "sac-lag", "ppo-lag", "ppo-lag/pid", "cpo", "cvpo"),
     seeds=THREE_SEEDS,
     reference=DS_AHP_SAC,
     episodes=300,

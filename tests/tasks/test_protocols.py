@@ -24,7 +24,7 @@ EXPECTED = {
     "bullet": (["bullet-nav"], MAIN_ALGORITHMS + PLANNERS, [0, 1, 2, 3, 4]),
     "bullet-dynamic": (["bullet-nav-dynamic"], MAIN_ALGORITHMS, [0, 1, 2]),
     "point-goal-standard": (["point-goal1-full"], ["ds-ahp-sac", "sac", "sac-lag", "ppo-lag",
-                                                   "ppo-lag/pid", "cpo"], [0, 1, 2]),
+                                                   "ppo-lag/pid", "cpo", "cvpo"], [0, 1, 2]),
     "planners": (["nav2d"], PLANNERS, [0, 1, 2, 3, 4]),
 }
 
