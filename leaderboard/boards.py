@@ -4,6 +4,7 @@ The layout (the committed boards in ``leaderboard/results/`` follow it):
 
     ROOT/index.html      the all-runs board   suite leaderboard --out ROOT
     ROOT/P/index.html    a protocol's board   suite leaderboard --protocol P --out ROOT/P
+    ROOT/cross-engine/   the cross-engine view suite leaderboard --cross-engine --out ROOT/cross-engine
 
 A board's page links only to boards that exist: an ``index.html`` in that place
 that was written by the suite (it carries a ``<meta name="suite-board">`` saying
@@ -28,7 +29,10 @@ from pathlib import Path
 
 ALL_RUNS = "all-runs"
 PROTOCOL = "protocol"
-BOARD_META = "suite-board"  # <meta name="suite-board" content="all-runs" | "protocol">
+CROSS_ENGINE = "cross-engine"  # a subfolder of the root, as a protocol's board
+SUBFOLDER_KINDS = (PROTOCOL, CROSS_ENGINE)
+# <meta name="suite-board" content="all-runs" | "protocol" | "cross-engine">
+BOARD_META = "suite-board"
 NAV_START = "<!-- boards -->"
 NAV_END = "<!-- /boards -->"
 PAGE = "index.html"
@@ -40,7 +44,8 @@ _TITLE = re.compile(r"<title>(.*?)</title>", re.DOTALL)
 
 @dataclass(frozen=True)
 class Board:
-    """One board of a layout: its folder, its kind (ALL_RUNS or PROTOCOL) and its title."""
+    """One board of a layout: its folder, its kind (ALL_RUNS, PROTOCOL or CROSS_ENGINE)
+    and its title."""
 
     directory: Path
     kind: str
@@ -59,7 +64,7 @@ class Board:
 
     @property
     def label(self) -> str:
-        """How the other boards name it: 'all runs', or a protocol board's folder name."""
+        """How the other boards name it: 'all runs', or a subfolder board's folder name."""
         return "all runs" if self.kind == ALL_RUNS else self.directory.resolve().name
 
 
@@ -76,7 +81,7 @@ def read_board(directory: Path) -> Board | None:
     except OSError:
         return None
     kind = _META.search(head)
-    if kind is None or kind.group(1) not in (ALL_RUNS, PROTOCOL):
+    if kind is None or kind.group(1) not in (ALL_RUNS, *SUBFOLDER_KINDS):
         return None
     title = _TITLE.search(head)
     return Board(directory, kind.group(1), unescape(title.group(1)) if title else "")
@@ -93,8 +98,11 @@ def layout_boards(current: Board) -> list[Board]:
         if key in found:
             continue
         board = read_board(directory)
-        # The root holds the all-runs board, its subfolders protocol boards.
-        if board is not None and board.kind == (ALL_RUNS if directory == root else PROTOCOL):
+        # The root holds the all-runs board, its subfolders the protocol boards and the
+        # cross-engine view.
+        if board is not None and (
+            board.kind == ALL_RUNS if directory == root else board.kind in SUBFOLDER_KINDS
+        ):
             found[key] = board
     return sorted(found.values(), key=lambda board: (board.kind != ALL_RUNS, board.label))
 

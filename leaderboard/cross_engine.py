@@ -15,8 +15,8 @@ budgets and the planners' rows are left out). Written into ``out_dir``:
 - ``cross_engine.csv``: one line per method x task x metric;
 - ``cross_engine.png``: SR and episode cost per task, IQM and CI per method.
 
-The page carries no board marker (``leaderboard.boards``): it is not one of the
-layout's boards, so writing it touches no other page.
+The page is a board of the layout (``leaderboard.boards``, kind ``cross-engine``,
+in ROOT/cross-engine): it links to the other boards and they to it.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from leaderboard.aggregate import (
     entry_label,
     same_budget,
 )
+from leaderboard.boards import CROSS_ENGINE, Board, layout_boards, navigation, refresh_navigation
 from leaderboard.build import LeaderboardFiles, make_out_dir
 from leaderboard.html import html_page
 from leaderboard.plots import pyplot
@@ -301,11 +302,15 @@ def build_cross_engine_board(
     )
     markdown_path.write_text(text, encoding="utf-8")
     csv_path.write_text(cross_engine_csv(view), encoding="utf-8")
+    board = Board(out_dir, CROSS_ENGINE, title)
+    boards = layout_boards(board)
     html_path.write_text(
         html_page(title=title, intro=intro, sections=sections,
-                  figures={SECTION_METRICS: [figure]}),
+                  figures={SECTION_METRICS: [figure]}, board_kind=CROSS_ENGINE,
+                  navigation=navigation(board, boards)),
         encoding="utf-8",
     )
+    refresh_navigation(board, boards)
     return LeaderboardFiles(markdown_path, csv_path, [figure], text, html_path)
 
 

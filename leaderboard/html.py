@@ -184,7 +184,8 @@ def html_page(
     ``leaderboard.boards``), title, intro paragraphs, the coverage line, the contents, per
     section (a task at one budget) its notes, tables, footnotes, findings and
     ``figures[section.key]`` grouped by kind, then each (heading, PNGs) of ``appendix``.
-    ``board_kind`` ('all-runs', 'protocol') marks the page as a board of a layout."""
+    ``board_kind`` ('all-runs', 'protocol', 'cross-engine') marks the page as a board of a
+    layout."""
     appendix = [(heading, paths) for heading, paths in appendix if paths]
     body = [navigation] if navigation else []
     body.append(f"<h1>{escape(title)}</h1>")

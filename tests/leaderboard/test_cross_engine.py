@@ -213,7 +213,7 @@ def test_the_files_are_written(board):
     for table_id in ("sr-metrics", "cost-metrics", "welch-engines", "kendall-ranks"):
         assert f'id="{table_id}"' in page
     assert "<td>0.94 [0.83, 1.00] (3 seeds)</td>" in page
-    assert 'name="suite-board"' not in page  # not one of the layout's boards
+    assert '<meta name="suite-board" content="cross-engine">' in page  # one of the layout's
 
 
 def test_fewer_than_two_tasks_is_an_error_naming_what_to_run(tmp_path):
@@ -265,3 +265,16 @@ def test_the_cli_view_loads_no_algorithm_and_no_torch(store_path, tmp_path):
                             text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "loaded: []"
+
+
+def test_the_view_is_a_board_of_the_layout_linked_both_ways(store_path, tmp_path):
+    """Written as ROOT/cross-engine beside ROOT's all-runs board, each page links the other."""
+    root = tmp_path / "boards"
+    assert main(["leaderboard", "--db", str(store_path), "--out", str(root)]) == 0
+    assert main(["leaderboard", "--cross-engine", "--db", str(store_path),
+                 "--out", str(root / "cross-engine")]) == 0
+    view_page = (root / "cross-engine" / "index.html").read_text(encoding="utf-8")
+    all_runs_page = (root / "index.html").read_text(encoding="utf-8")
+    assert '<meta name="suite-board" content="cross-engine">' in view_page
+    assert 'href="../index.html"' in view_page
+    assert 'href="cross-engine/index.html"' in all_runs_page
