@@ -219,6 +219,11 @@ POINT_GOAL = ProtocolSpec(
     reference=DS_AHP_SAC,
     description="SafetyPointGoal1 (MuJoCo): 120 episodes of 300 steps, metrics over the last 30",
     claims=SAFER_WITHOUT_SUCCESS,
+    settings_note="The study's setting, not the published SafetyPointGoal1-v0 one: 300-step "
+    "episodes (published: 1000), a per-step limit of 0.3, i.e. up to 90 hazard steps per "
+    "episode (published: 25 per 1000-step episode), and 3.6 x 10^4 env steps per run "
+    "(published: about 10^6 off-policy, 10^7 on-policy). For the standard setting see the "
+    "point-goal-standard board.",
 )
 BULLET = ProtocolSpec(
     id="bullet",
