@@ -27,6 +27,8 @@ updates are timed (median) and one more is counted. Algorithms with a
 seed-batched class are measured a second time as a batch of
 ``Budget.batch_members`` seeds (``variant`` "K=5"): one update of all members
 against the floor of all members' products, which is what batching buys.
+Every floor row also gives its target (issue 19: :func:`floor_target`) and the
+update's multiple of it: above 1, the target is missed by that factor.
 """
 
 from __future__ import annotations
@@ -48,6 +50,29 @@ from suite.rollout import train
 from suite.runner import Job, make_env, resolve
 from suite.seeding import run_seeds
 from suite.types import Transition
+
+# The speed targets (issue 19), in multiples of the floor at peak: an off-policy update
+# at K = 1 within 3x, a K = 5 batch within 2x, PPO-Lag and CPO within 4x, SAC-Lag at
+# OmniSafe's update work within 2x. Each floor row says where its update stands against it.
+ON_POLICY = ("ppo-lag", "cpo")
+BATCH_TARGET, OFF_POLICY_TARGET, ON_POLICY_TARGET, CONFIGURED_TARGET = 2.0, 3.0, 4.0, 2.0
+
+
+def floor_target(algorithm_id: str, variant: str) -> float:
+    """The target of a floor row, in multiples of the floor at peak."""
+    if variant.startswith("K="):
+        return BATCH_TARGET
+    if variant != "default":
+        return CONFIGURED_TARGET
+    return ON_POLICY_TARGET if algorithm_id in ON_POLICY else OFF_POLICY_TARGET
+
+
+def target_rows(row, algorithm_id: str, variant: str, over_floor: float) -> list[Row]:
+    """The target and the update's multiple of it (above 1: missed by that factor)."""
+    target = floor_target(algorithm_id, variant)
+    return [row("target_over_floor", "x", target), row("update_over_target", "x",
+                                                        over_floor / target)]
+
 
 PEAK_SIZE = 1024
 UPDATE_SHAPE = (256, 64, 64)  # (rows, inner, columns)
@@ -191,6 +216,7 @@ def measure_floor(
         row("floor_ms_at_peak", "ms", at_peak * 1e3),
         row("floor_ms_at_update_shapes", "ms", floor_seconds(flops, rates, "shaped") * 1e3),
         row("update_over_floor_at_peak", "x", seconds / at_peak),
+        *target_rows(row, algorithm_id, variant, seconds / at_peak),
     ]
 
 
@@ -263,6 +289,7 @@ def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, fl
         row("update_ms", "ms", update * 1e3),
         row("floor_ms_at_peak", "ms", at_peak * 1e3),
         row("update_over_floor_at_peak", "x", update / at_peak),
+        *target_rows(row, algorithm_id, variant, update / at_peak),
     ]
 
 

@@ -207,6 +207,13 @@ def test_every_learner_has_floor_rows_with_a_counted_floor(quick_run):
         assert 0 < metrics["floor_ms_at_peak"] < metrics["update_ms"], algorithm
         assert metrics["update_over_floor_at_peak"] == pytest.approx(
             metrics["update_ms"] / metrics["floor_ms_at_peak"], rel=1e-4)
+        # Issue 19's target for the row, and the update's multiple of it
+        variant = algorithm[1]
+        target = (2.0 if variant.startswith("K=") or variant != "default"
+                  else 4.0 if algorithm[0] in ("ppo-lag", "cpo") else 3.0)
+        assert metrics["target_over_floor"] == target, algorithm
+        assert metrics["update_over_target"] == pytest.approx(
+            metrics["update_over_floor_at_peak"] / target, rel=1e-4)
     members = bench.QUICK_BUDGET.batch_members
     for algorithm in seed_batched_algorithms():
         single = floors[(algorithm, "default")]["floor_ms_at_peak"]
