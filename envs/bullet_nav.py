@@ -135,17 +135,14 @@ class BulletSafeNavEnv(ReplayablePickle, SelfTruncatingSpec, gym.Env):
         self._centers: np.ndarray | None = None  # (1, K, 2) the layout's discs, for the push-back
         self._inflated_radii: np.ndarray | None = None  # (1, K) radius + vehicle radius
         self._world: BulletWorld | None = None  # built last: nothing above can leave it open
-        self._world = self._build_world()
-
-    def _build_world(self) -> BulletWorld:
-        return BulletWorld(
+        self._world = BulletWorld(
             world_size=self.params.world_size,
             num_obstacles=self.params.num_obstacles,
             vehicle_radius=self.params.vehicle_radius,
             lidar_range=self.params.lidar_range,
             dt=self.params.dt,
             physics=self.physics,
-            dynamic=self.mode == "dynamic",
+            dynamic=mode == "dynamic",
         )
 
     # ------------------------------------------------------------------ state
