@@ -213,8 +213,14 @@ def write_records(
 ) -> Path:
     """Write the records of the runs in ``rows`` to ``path`` (replaced whole, never left
     half written). Run ids are renumbered from 1 in the board's order."""
+    return write_run_records(path, board_runs(rows), selection)
+
+
+def write_run_records(
+    path: str | Path, runs: list[RunScore], selection: BoardSelection
+) -> Path:
+    """Write the records of ``runs`` to ``path`` as :func:`write_records` does, in their order."""
     path = Path(path)
-    runs = board_runs(rows)
     try:
         with tempfile.TemporaryDirectory(prefix="records-") as folder:
             database = Path(folder) / "records.db"

@@ -11,6 +11,7 @@
     suite leaderboard --records DIR/records.db.xz [--out DIR]
     suite leaderboard --cross-engine [--db PATH] [--out DIR]
     suite run --protocol all; suite leaderboard --protocol all --out leaderboard/results
+    suite export --db PATH --out DIR;  suite import DIR... --db PATH   (a grid between machines)
     suite bench [--quick] [--only envs,algos,train,batch,floor,numerics] [--out DIR]
     suite render --db PATH (--run ID | --task T --algo A [--seed S]) [--episodes N] [--out F.gif]
 
@@ -136,6 +137,19 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the same methods on the NumPy, PyBullet and MuJoCo tasks side by "
                        "side, each at its own budget (default --out "
                        f"{DEFAULT_OUT}/cross-engine)")
+
+    export = commands.add_parser(
+        "export", help="write the finished runs no earlier part holds as DIR's next part, to "
+        "carry a grid to another machine or session (`suite import` reads it)")
+    export.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
+    export.add_argument("--out", required=True, metavar="DIR",
+                        help="the grid's folder of parts (part-0001.db.xz, ...)")
+    load = commands.add_parser(
+        "import", help="put the runs of exported parts or board records into a results "
+        "database (runs it has finished are kept), so that `suite run` trains only the rest")
+    load.add_argument("sources", nargs="+", metavar="PATH",
+                      help="a folder of parts, a part, or a board's records (folder or file)")
+    load.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
 
     bench = commands.add_parser(
         "bench", help="env, update and training throughput, as ratios to a baseline in the run")
@@ -553,6 +567,27 @@ def command_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def command_transfer(args: argparse.Namespace) -> int:
+    """`suite export` and `suite import` (leaderboard.shards)."""
+    from leaderboard import shards
+
+    if args.command == "export":
+        exported = shards.export_runs(args.db, args.out)
+        earlier = f"; {exported.already} already in earlier parts" if exported.already else ""
+        if exported.path is None:
+            print(f"nothing to export: every finished run of {args.db} is in {args.out}{earlier}")
+        else:
+            size = exported.path.stat().st_size / 1e6
+            print(f"exported {exported.runs} finished runs to {exported.path} "
+                  f"({size:.1f} MB){earlier}")
+        return 0
+    Path(args.db).parent.mkdir(parents=True, exist_ok=True)
+    imported = shards.import_runs(args.sources, args.db)
+    print(f"imported {imported.runs} runs from {imported.files} file(s) into {args.db}"
+          + (f"; {imported.already} it had already" if imported.already else ""))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
@@ -570,6 +605,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return command_status(args)
         if args.command == "bench":
             return command_bench(args)
+        if args.command in ("export", "import"):
+            return command_transfer(args)
         if args.command == "render":
             from suite.render import command_render
 

@@ -257,39 +257,88 @@ class ResultsStore:
         the evals table is the training episodes completed when it was evaluated);
         ``execution`` says how it ran (alone, or as a member of a seed batch).
         """
-        evals = list(evals)
         with self._connection:
-            episodes = list(episodes)
-            self._connection.executemany(
-                f"INSERT INTO evals (run_id, episode, layout, {', '.join(EVAL_COLUMNS)})"
-                f" VALUES (?, ?, ?{', ?' * len(EVAL_COLUMNS)})",
-                [
-                    (run_id, len(episodes), record.episode,
-                     *(_column_value(record, name) for name in EVAL_COLUMNS))
-                    for record in evals
-                ],
-            )
-            self._connection.executemany(
-                f"INSERT INTO episodes (run_id, {', '.join(EPISODE_COLUMNS)})"
-                f" VALUES (?{', ?' * len(EPISODE_COLUMNS)})",
-                [
-                    (run_id, *(_column_value(record, name) for name in EPISODE_COLUMNS))
-                    for record in episodes
-                ],
-            )
-            self._connection.executemany(
-                "INSERT INTO diagnostics (run_id, episode, name, value) VALUES (?, ?, ?, ?)",
-                [
-                    (run_id, episode, name, float(value))
-                    for episode, values in enumerate(diagnostics)
-                    for name, value in values.items()
-                ],
+            self._insert_records(
+                run_id, list(episodes), evals,
+                ((episode, name, value) for episode, values in enumerate(diagnostics)
+                 for name, value in values.items()),
             )
             self._connection.execute(
                 "UPDATE runs SET status='done', finished_at=?, wall_seconds=?, env_steps=?,"
                 " execution=? WHERE run_id=?",
                 (time.time(), wall_seconds, env_steps, execution, run_id),
             )
+
+    def insert_finished_run(
+        self,
+        run: RunRow,
+        episodes: Iterable[EpisodeRecord],
+        evals: Iterable[EpisodeRecord],
+        diagnostics: dict[str, list[tuple[int, float]]],
+    ) -> int:
+        """Add a run finished elsewhere (another store, `suite import`) as it was: its key,
+        config, code version, times and records, in one transaction. An unfinished attempt
+        at the same key is replaced; a finished one is an error (a run is never made twice)."""
+        key = run.key
+        with self._connection:
+            existing = self.find(key)
+            if existing is not None:
+                if existing.status == "done":
+                    raise SuiteError(f"run {key} is already done; it is never run twice")
+                self._connection.execute("DELETE FROM runs WHERE run_id=?", (existing.run_id,))
+            cursor = self._connection.execute(
+                "INSERT INTO runs (task, algorithm, variant, config_hash, seed, episodes_budget,"
+                " status, config, task_spec, code_version, started_at, finished_at, wall_seconds,"
+                " env_steps, driver, execution, overrides)"
+                " VALUES (?, ?, ?, ?, ?, ?, 'done', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    key.task, key.algorithm, key.variant, key.config_hash, key.seed,
+                    run.episodes_budget,
+                    json.dumps(run.config, sort_keys=True),
+                    json.dumps(run.task_spec, sort_keys=True),
+                    run.code_version, run.started_at, run.finished_at, run.wall_seconds,
+                    run.env_steps, run.driver, run.execution,
+                    None if run.overrides is None else json.dumps(run.overrides, sort_keys=True),
+                ),
+            )
+            run_id = int(cursor.lastrowid)
+            self._insert_records(
+                run_id, list(episodes), evals,
+                ((episode, name, value) for name, series in diagnostics.items()
+                 for episode, value in series),
+            )
+        return run_id
+
+    def _insert_records(
+        self,
+        run_id: int,
+        episodes: list[EpisodeRecord],
+        evals: Iterable[EpisodeRecord],
+        diagnostics: Iterable[tuple[int, str, float]],
+    ) -> None:
+        """A run's episodes, evaluation and (episode, name, value) diagnostics, inside the
+        caller's transaction."""
+        self._connection.executemany(
+            f"INSERT INTO evals (run_id, episode, layout, {', '.join(EVAL_COLUMNS)})"
+            f" VALUES (?, ?, ?{', ?' * len(EVAL_COLUMNS)})",
+            [
+                (run_id, len(episodes), record.episode,
+                 *(_column_value(record, name) for name in EVAL_COLUMNS))
+                for record in evals
+            ],
+        )
+        self._connection.executemany(
+            f"INSERT INTO episodes (run_id, {', '.join(EPISODE_COLUMNS)})"
+            f" VALUES (?{', ?' * len(EPISODE_COLUMNS)})",
+            [
+                (run_id, *(_column_value(record, name) for name in EPISODE_COLUMNS))
+                for record in episodes
+            ],
+        )
+        self._connection.executemany(
+            "INSERT INTO diagnostics (run_id, episode, name, value) VALUES (?, ?, ?, ?)",
+            [(run_id, episode, name, float(value)) for episode, name, value in diagnostics],
+        )
 
     def heartbeat(self, episodes_done: dict[int, int | None]) -> None:
         """run_id -> episodes done (None: queued) of a live grid's unfinished runs, so
