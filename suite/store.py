@@ -214,11 +214,7 @@ class ResultsStore:
         variant's defaults ({} for none; None leaves them unrecorded).
         """
         with self._connection:
-            existing = self.find(key)
-            if existing is not None:
-                if existing.status == "done":
-                    raise SuiteError(f"run {key} is already done; it is never run twice")
-                self._connection.execute("DELETE FROM runs WHERE run_id=?", (existing.run_id,))
+            self._clear_unfinished(key)
             cursor = self._connection.execute(
                 "INSERT INTO runs (task, algorithm, variant, config_hash, seed, episodes_budget,"
                 " status, config, task_spec, code_version, started_at, driver, overrides)"
@@ -281,11 +277,7 @@ class ResultsStore:
         at the same key is replaced; a finished one is an error (a run is never made twice)."""
         key = run.key
         with self._connection:
-            existing = self.find(key)
-            if existing is not None:
-                if existing.status == "done":
-                    raise SuiteError(f"run {key} is already done; it is never run twice")
-                self._connection.execute("DELETE FROM runs WHERE run_id=?", (existing.run_id,))
+            self._clear_unfinished(key)
             cursor = self._connection.execute(
                 "INSERT INTO runs (task, algorithm, variant, config_hash, seed, episodes_budget,"
                 " status, config, task_spec, code_version, started_at, finished_at, wall_seconds,"
@@ -308,6 +300,15 @@ class ResultsStore:
                  for episode, value in series),
             )
         return run_id
+
+    def _clear_unfinished(self, key: RunKey) -> None:
+        """Remove what an unfinished attempt at ``key`` left (inside the caller's transaction);
+        a finished run is an error: a run is never made twice."""
+        existing = self.find(key)
+        if existing is not None:
+            if existing.status == "done":
+                raise SuiteError(f"run {key} is already done; it is never run twice")
+            self._connection.execute("DELETE FROM runs WHERE run_id=?", (existing.run_id,))
 
     def _insert_records(
         self,
