@@ -138,6 +138,7 @@ DS_AHP_SAC = Entry("ds-ahp-sac")
 # SPEC 5 `main`: the study's method and the six baselines (both SAC-Lagrangian forms).
 MAIN_ENTRIES = _entries("ds-ahp-sac", "sac", "sac-lag", "sac-lag-single", "ppo-lag", "cpo", "cvpo")
 FIVE_SEEDS = (0, 1, 2, 3, 4)
+TEN_SEEDS = tuple(range(10))
 # The classical planners (algos.planners, issue 16): what navigation without learning
 # achieves on the SafeNav2D worlds, and the reference planner's estimate of the least cost
 # the world allows. Yardsticks on the boards, never compared (leaderboard: row.planner).
@@ -161,14 +162,16 @@ SAFER_WITHOUT_SUCCESS = (
 )
 THREE_SEEDS = (0, 1, 2)
 
+# main has 10 seeds where the study ran 5: with 5, DS-AHP-SAC's lower episode cost than
+# SAC's came out at p 0.0005, 0.32 and 0.03 in three runs of the grid (issue 14).
 MAIN = ProtocolSpec(
     id="main",
     tasks=("nav2d",),
     entries=MAIN_ENTRIES + PLANNER_ENTRIES,
-    seeds=FIVE_SEEDS,
+    seeds=TEN_SEEDS,
     reference=DS_AHP_SAC,
-    description="SafeNav2D: DS-AHP-SAC against the six baselines, 5 seeds, 500 episodes; the "
-    "classical planners beside them",
+    description="SafeNav2D: DS-AHP-SAC against the six baselines, 10 seeds (the study ran 5), "
+    "500 episodes; the classical planners beside them",
     claims=SAFER_THAN_BASELINES,
 )
 ABLATION = ProtocolSpec(
@@ -293,7 +296,6 @@ BUDGET_ENTRIES = _entries(
     "cpo",
     "cvpo",
 )
-TEN_SEEDS = tuple(range(10))
 BUDGET = ProtocolSpec(
     id="budget",
     tasks=("nav2d", "nav2d-hard"),

@@ -12,7 +12,7 @@ MAIN_ALGORITHMS = ["ds-ahp-sac", "sac", "sac-lag", "sac-lag-single", "ppo-lag", 
 PLANNERS = ["apf", "dwa", "reference-planner"]
 # id -> (tasks, entries as labels, seeds): SPEC 5's table.
 EXPECTED = {
-    "main": (["nav2d"], MAIN_ALGORITHMS + PLANNERS, [0, 1, 2, 3, 4]),
+    "main": (["nav2d"], MAIN_ALGORITHMS + PLANNERS, list(range(10))),
     "ablation": (["nav2d"], ["ds-ahp-sac", "ds-ahp-sac/no-ds", "ds-ahp-sac/no-ahp",
                              "ds-ahp-sac/static-ahp"], [0, 1, 2, 3, 4]),
     "lambda": (["nav2d"], ["ds-ahp-sac/lam-max-0.3", "ds-ahp-sac/lam-max-0.5", "ds-ahp-sac",
