@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from leaderboard.build import build_protocol_leaderboard
+from leaderboard.records import open_records
 from leaderboard.shards import export_runs, import_runs, part_files
 from suite.cli import main
 from suite.errors import SuiteError
@@ -139,3 +140,21 @@ def test_the_commands_say_what_they_did_and_refuse_bad_paths(tmp_path, capsys):
     assert "is not a part or board records file" in capsys.readouterr().err
     with pytest.raises(SuiteError, match="is a file"):
         export_runs(source, source)
+
+
+GRIDS = Path(__file__).resolve().parents[2] / "leaderboard" / "grids"
+
+
+@pytest.mark.parametrize("folder", sorted(path for path in GRIDS.iterdir() if path.is_dir()),
+                         ids=lambda path: path.name)
+def test_every_committed_part_reads_and_holds_each_run_once(folder):
+    """The committed parts are what the next session resumes from: each must open (its CRC
+    and format checked) and no run may be in two parts (an export wrote it twice)."""
+    seen = {}
+    for part in part_files(folder):
+        with open_records(part) as records:
+            runs = records.store.runs(status=None)
+        assert runs and all(run.status == "done" for run in runs), part.name
+        for run in runs:
+            assert run.key not in seen, f"{run.key} in {seen.get(run.key)} and {part.name}"
+            seen[run.key] = part.name
