@@ -9,6 +9,7 @@ import scipy.stats
 
 from leaderboard.build import build_protocol_leaderboard
 from leaderboard.protocol import format_seeds, select_protocol_runs
+from suite.registry import PROTOCOLS
 from suite.runner import Job, resolve, task_to_dict
 from suite.store import ResultsStore
 from tests.leaderboard.stores import TINY_PROTOCOL, TINY_RUNS, write_protocol_runs, write_run
@@ -131,7 +132,8 @@ def test_runs_csv_has_one_line_per_run_with_its_values(protocol_board):
 
 def test_protocols_are_found_by_id(tmp_path, store):
     files = build_protocol_leaderboard(store, "main", tmp_path / "main")
-    assert "0 of 50 runs finished" in files.text  # the tiny runs are none of main's
+    jobs = len(PROTOCOLS.get("main").jobs())
+    assert f"0 of {jobs} runs finished" in files.text  # the tiny runs are none of main's
 
 
 @pytest.mark.parametrize(

@@ -35,7 +35,8 @@ def test_building_a_board_imports_no_algorithm_and_no_torch(tmp_path):
     result = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True,
                             text=True, timeout=600)
     assert result.returncode == 0, result.stderr
-    assert "**2 of 50 runs finished; missing:" in result.stdout  # ds-ahp-sac and sac seed 0
+    # ds-ahp-sac and sac seed 0
+    assert f"**2 of {len(main.jobs())} runs finished; missing:" in result.stdout
     assert result.stdout.strip().splitlines()[-1] == "loaded: []"
 
 
