@@ -22,6 +22,7 @@ in the database they were made in).
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from leaderboard.records import (
     write_run_records,
 )
 from suite.errors import SuiteError
-from suite.store import ResultsStore, RunKey
+from suite.store import ResultsStore, RunKey, RunRow
 
 PART_PATTERN = re.compile(r"part-(\d{4,})\.db\.xz")
 
@@ -53,6 +54,7 @@ class Imported:
     files: int
     runs: int  # runs added to the database
     already: int  # runs the database had finished already
+    live: int = 0  # runs a live `suite run` on the database is training (queued or running)
 
 
 def part_files(folder: Path) -> list[Path]:
@@ -99,11 +101,18 @@ def export_runs(database: str | Path, folder: str | Path) -> Exported:
     return Exported(path, len(scores), already)
 
 
-def import_runs(sources: list[str | Path], database: str | Path) -> Imported:
+def import_runs(
+    sources: list[str | Path],
+    database: str | Path,
+    *,
+    live: Callable[[RunRow], bool] = lambda run: False,
+) -> Imported:
     """Put the runs of ``sources`` (parts, shard folders, board records or board folders)
-    into ``database``, keeping the runs it has finished already."""
+    into ``database``, keeping the runs it has finished already and leaving out the
+    unfinished ones ``live`` says a running grid is training (the command line passes
+    suite.status's test; the leaderboard does not read the grid's state itself)."""
     files = _source_files(sources)
-    added = already = 0
+    added = already = busy = 0
     with ResultsStore.open(database) as store:
         for path in files:
             with open_records(path) as records:
@@ -112,6 +121,10 @@ def import_runs(sources: list[str | Path], database: str | Path) -> Imported:
                     if existing is not None and existing.status == "done":
                         already += 1
                         continue
+                    # A live grid would write its own result over the imported one.
+                    if existing is not None and live(existing):
+                        busy += 1
+                        continue
                     store.insert_finished_run(
                         run,
                         records.store.episodes(run.run_id),
@@ -119,7 +132,7 @@ def import_runs(sources: list[str | Path], database: str | Path) -> Imported:
                         records.store.diagnostics(run.run_id),
                     )
                     added += 1
-    return Imported(len(files), added, already)
+    return Imported(len(files), added, already, busy)
 
 
 def _source_files(sources: list[str | Path]) -> list[Path]:

@@ -581,10 +581,15 @@ def command_transfer(args: argparse.Namespace) -> int:
             print(f"exported {exported.runs} finished runs to {exported.path} "
                   f"({size:.1f} MB){earlier}")
         return 0
-    Path(args.db).parent.mkdir(parents=True, exist_ok=True)
-    imported = shards.import_runs(args.sources, args.db)
+    from suite.status import run_state
+
+    imported = shards.import_runs(
+        args.sources, args.db, live=lambda run: run_state(run) in ("running", "queued"))
     print(f"imported {imported.runs} runs from {imported.files} file(s) into {args.db}"
           + (f"; {imported.already} it had already" if imported.already else ""))
+    if imported.live:
+        print(f"left out {imported.live} runs a live `suite run` on {args.db} is training: "
+              "import again when it has stopped", file=sys.stderr)
     return 0
 
 

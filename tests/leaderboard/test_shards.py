@@ -158,3 +158,20 @@ def test_every_committed_part_reads_and_holds_each_run_once(folder):
         for run in runs:
             assert run.key not in seen, f"{run.key} in {seen.get(run.key)} and {part.name}"
             seen[run.key] = part.name
+
+
+def test_import_leaves_out_the_runs_a_live_grid_is_training(tmp_path, capsys):
+    source = _grid(tmp_path / "grid.db")
+    export_runs(source, tmp_path / "parts")
+    target = tmp_path / "target.db"
+    sac0 = next(key for key in _snapshot(source) if key.algorithm == "sac" and key.seed == 0)
+    with ResultsStore.open(target) as store:  # a live `suite run` on target is training sac 0
+        run_id = store.start_run(sac0, episodes_budget=6, config={}, task_spec={},
+                                 code_version="x")
+        store.heartbeat({run_id: 3})
+    assert main(["import", str(tmp_path / "parts"), "--db", str(target)]) == 0
+    captured = capsys.readouterr()
+    assert f"imported {len(TINY_RUNS)} runs" in captured.out
+    assert "left out 1 runs a live `suite run`" in captured.err
+    with ResultsStore.open(target) as store:
+        assert store.find(sac0).status == "running"
