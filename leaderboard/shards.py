@@ -121,7 +121,8 @@ def import_runs(
                     if existing is not None and existing.status == "done":
                         already += 1
                         continue
-                    # A live grid would write its own result over the imported one.
+                    # A live grid is training it: replacing its row would orphan what that
+                    # grid writes when the run ends.
                     if existing is not None and live(existing):
                         busy += 1
                         continue
