@@ -76,8 +76,9 @@ def export_runs(database: str | Path, folder: str | Path) -> Exported:
     if not Path(database).is_file():
         raise SuiteError(f"no results database at {str(database)!r}: pass the --db a grid wrote")
     with ResultsStore.open(database) as store:
-        finished = [run for run in store.runs(status="done") if run.key not in exported]
-        already = len(store.runs(status="done")) - len(finished)
+        done = store.runs(status="done")
+        finished = [run for run in done if run.key not in exported]
+        already = len(done) - len(finished)
         if not finished:
             return Exported(None, 0, already)
         # In key order, so that the same runs give the same part whatever their ids were.
