@@ -226,9 +226,25 @@ def _write(
         encoding="utf-8",
     )
     refresh_navigation(board, boards)
+    _remove_stale_figures(out_dir, task_plots + diagnostics)
     return LeaderboardFiles(
         markdown_path, csv_path, task_plots + diagnostics, text, html_path, records
     )
+
+
+# The names of the figures a board writes; a PNG in its folder with one of these
+# prefixes that this write did not make is left over from an earlier write.
+FIGURE_PREFIXES = ("learning_curves_", "headline_", "pareto_", "diagnostics_")
+
+
+def _remove_stale_figures(out_dir: Path, written: Sequence[Path]) -> None:
+    """Delete the board's own figures that this write did not make (a task, row or
+    series that is gone, or an earlier layout's name), so the folder shows only what its
+    page links. Other files, and other boards' folders, are left alone."""
+    keep = {path.name for path in written}
+    for path in out_dir.glob("*.png"):
+        if path.name.startswith(FIGURE_PREFIXES) and path.name not in keep:
+            path.unlink()
 
 
 def _budgets_intro(protocol: ProtocolSpec) -> str:

@@ -83,10 +83,19 @@ def test_diagnostics_plot_per_row_with_seed_means(tmp_path):
         (row, _) = collect(store)
         episodes, lam = seed_mean_series(row)["lam"]
         assert episodes.tolist() == [2, 3] and lam.tolist() == pytest.approx([0.2, 0.4])
-        files = build_leaderboard(store, tmp_path / "out")
+        out = tmp_path / "out"
+        out.mkdir()
+        # An earlier write's figures (an older layout's name, a row that is gone), and
+        # files that are not the board's.
+        for name in ("learning_curves_nav2d.png", "diagnostics_nav2d_sac.png", "map.png", "notes.txt"):
+            (out / name).write_bytes(b"old")
+        files = build_leaderboard(store, out)
     names = [path.name for path in files.plots]
     assert "diagnostics_nav2d_ds-ahp-sac.png" in names
     assert not any(name.startswith("diagnostics_nav2d_sac") for name in names)
+    pngs = sorted(path.name for path in out.glob("*.png"))
+    assert pngs == sorted([*names, "map.png"])  # the page's figures, and the file not its own
+    assert (out / "notes.txt").read_bytes() == b"old"
 
 
 def test_several_stores_merge_and_a_run_in_both_counts_once(tmp_path):
