@@ -36,6 +36,11 @@ class Budget:
     # train() truncates the update section's episodes here, so that a repeat can end
     # soon after its updates (CVPO learns 75 times in a 300-step episode).
     update_episode_steps: int = 50
+    # The floor section: learned updates timed per row (None: update_repeats x 10), and
+    # how long each repeat of the matrix-product rates lasts.
+    floor_updates: int | None = None
+    matmul_seconds: float = 0.2
+    matmul_repeats: int = 5
     train_steps: int = 1200  # env steps per training repeat, at least (whole episodes)
     train_episode_steps: int | None = None  # None: the task's episodes (300 steps)
     train_warmup_updates: int = 2  # learned update()s before timing; 2 give the period
@@ -43,6 +48,10 @@ class Budget:
     batch_members: int = 5
     batch_episodes: int = 6
     batch_warmup_steps: int = 256
+
+    @property
+    def floor_update_count(self) -> int:
+        return self.floor_updates or max(1, self.update_repeats * 10)
 
     def with_repeats(self, repeats: int) -> Budget:
         return dataclasses.replace(
@@ -57,6 +66,8 @@ QUICK_BUDGET = Budget(
     env_repeats=1, update_repeats=1, train_repeats=1,
     env_seconds=0.0, env_episodes=0.1,
     update_seconds=0.0,
+    # One timed update: an on-policy update is a whole rollout of env steps.
+    floor_updates=1, matmul_seconds=0.0, matmul_repeats=1,
     train_steps=50, train_episode_steps=50, train_warmup_updates=1,
     batch_members=2, batch_episodes=1, batch_warmup_steps=256,
 )

@@ -22,7 +22,7 @@ Two rates are measured for each kind, one thread, median of repeats:
   hidden layer at batch 256 (small products run well below peak).
 
 The learner is built on ``nav2d`` with its full default config (batch 256),
-trained through its warm-up, then ``Budget.update_repeats`` x 10 learned
+trained through its warm-up, then ``Budget.floor_update_count`` learned
 updates are timed (median) and one more is counted. Algorithms with a
 seed-batched class are measured a second time as a batch of
 ``Budget.batch_members`` seeds (``variant`` "K=5"): one update of all members
@@ -190,7 +190,7 @@ def measure_floor(
     try:
         train_until_learned(timed, env, 1, seed=0, episode_steps=episode_steps)
         already = len(timed.seconds)
-        updates = max(1, budget.update_repeats * 10)
+        updates = budget.floor_update_count
         train_until_learned(timed, env, updates, seed=1000, episode_steps=episode_steps)
         seconds = statistics.median(timed.seconds[already:])
         counted = CountedUpdates(timed)
@@ -247,7 +247,7 @@ def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, fl
     obs = np.stack([env.reset(seed=seed)[0] for seed, env in enumerate(envs)]).astype(np.float32)
     seconds: list[float] = []
     flops: tuple[float, float] | None = None
-    wanted = max(1, budget.update_repeats * 10)
+    wanted = budget.floor_update_count
     episode_steps = [0] * members
     try:
         while len(seconds) < wanted or flops is None:
@@ -296,16 +296,18 @@ def measure_batched_floor(algorithm_id: str, budget: Budget, rates: dict[str, fl
 class MatmulRates:
     """This CPU's matrix-product rates, measured once per bench run, when first needed."""
 
-    def __init__(self) -> None:
+    def __init__(self, budget: Budget) -> None:
         self._rates: dict[str, float] | None = None
+        self._timing = {"seconds": budget.matmul_seconds, "repeats": budget.matmul_repeats}
 
     def get(self) -> dict[str, float]:
         if self._rates is None:
             peak, shaped = (PEAK_SIZE, PEAK_SIZE, PEAK_SIZE), UPDATE_SHAPE
             self._rates = {
-                "peak": matmul_flops_per_second(*peak),
-                "shaped": matmul_flops_per_second(*shaped),
-                "numpy_peak": matmul_flops_per_second(*peak, backend="numpy"),
-                "numpy_shaped": matmul_flops_per_second(*shaped, backend="numpy"),
+                "peak": matmul_flops_per_second(*peak, **self._timing),
+                "shaped": matmul_flops_per_second(*shaped, **self._timing),
+                "numpy_peak": matmul_flops_per_second(*peak, backend="numpy", **self._timing),
+                "numpy_shaped": matmul_flops_per_second(*shaped, backend="numpy",
+                                                        **self._timing),
             }
         return self._rates

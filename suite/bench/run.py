@@ -92,7 +92,7 @@ def plan(sections: Sequence[str], budget: Budget) -> tuple[list[Measurement], li
                 "batch", f"{algorithm_id}: {budget.batch_members} seeds batched vs 1",
                 lambda algorithm_id=algorithm_id: measure_seed_batch(algorithm_id, budget)))
     if "floor" in sections:
-        rates = MatmulRates()
+        rates = MatmulRates(budget)
         for algorithm_id in learner_ids():
             measurements.append(Measurement(
                 "floor", f"{algorithm_id} update against its arithmetic floor",
