@@ -85,7 +85,7 @@ def diagnostic_plots(rows: list[LeaderboardRow], out_dir: Path) -> list[Path]:
             axis.set_visible(False)
         label = names[row.key]
         figure.suptitle(f"{row.key.task}: {label} diagnostics, mean over {len(row.runs)} seed(s)")
-        safe_label = re.sub(r"[^A-Za-z0-9._-]+", "_", label)
+        safe_label = re.sub(r"[^A-Za-z0-9._-]+", "_", label).strip("_")  # "sac (fixed)": sac_fixed
         path = out_dir / f"diagnostics_{row.key.task}_{safe_label}.png"
         figure.savefig(path, dpi=100)
         plt.close(figure)
