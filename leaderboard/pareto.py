@@ -22,7 +22,7 @@ from leaderboard.aggregate import (
     group_by_budget,
     sections,
 )
-from leaderboard.plots import REFERENCE_COLOR, draw_budget_line, pyplot
+from leaderboard.plots import draw_budget_line, entry_colors, pyplot
 
 SEED_ALPHA = 0.35
 FIXED_MARKER = "D"
@@ -32,15 +32,18 @@ def pareto_figures(rows: list[LeaderboardRow], out_dir: Path) -> dict[str, Path]
     """The last section anchor of each task with finished runs -> its pareto_<task>.png."""
     named = sections(rows)
     last_anchor = {task: named[task, budget].anchor for task, budget in group_by_budget(rows)}
+    palette = entry_colors(rows)  # the colours of the board's other figures
     figures = {}
     for task_id, anchor in last_anchor.items():
         task_rows = [row for row in rows if row.key.task == task_id and row.runs]
         if task_rows:
-            figures[anchor] = pareto_figure(task_id, task_rows, out_dir)
+            figures[anchor] = pareto_figure(task_id, task_rows, out_dir, palette)
     return figures
 
 
-def pareto_figure(task_id: str, task_rows: list[LeaderboardRow], out_dir: Path) -> Path:
+def pareto_figure(
+    task_id: str, task_rows: list[LeaderboardRow], out_dir: Path, palette: dict[str, str]
+) -> Path:
     plt = pyplot()
     metrics = (("sr", "SR"), ("return", "return")) if task_rows[0].task.has_success else (
         ("return", "return"),)
@@ -49,12 +52,11 @@ def pareto_figure(task_id: str, task_rows: list[LeaderboardRow], out_dir: Path) 
         squeeze=False,
     )
     methods = _methods(task_rows)
-    colors = _colors(methods)
     for axis, (metric, title) in zip(axes.flat, metrics):
         for group_rows in group_by_budget(task_rows).values():
             draw_budget_line(axis, group_rows)
         for label, (method_rows, fixed, reference) in methods.items():
-            _plot_method(axis, method_rows, metric, label, colors[label], fixed, reference)
+            _plot_method(axis, method_rows, metric, label, palette[label], fixed, reference)
         axis.set_xlabel("episode cost (final-window mean per seed)")
         axis.set_ylabel(title)
         axis.set_title(f"{title} against episode cost", fontsize=10)
@@ -85,14 +87,6 @@ def _methods(task_rows: list[LeaderboardRow]) -> dict[str, tuple[list[Leaderboar
         # The task's own limit (None) first, then from the tightest budget: the line's order.
         rows.sort(key=lambda row: (row.key.budget is not None, row.key.budget or 0.0))
     return methods
-
-
-def _colors(methods: dict) -> dict[str, str]:
-    others = iter(f"C{index}" for index in range(len(methods)))
-    return {
-        label: REFERENCE_COLOR if reference else next(others)
-        for label, (_, _, reference) in methods.items()
-    }
 
 
 def _plot_method(axis, rows, metric, label, color, fixed, reference) -> None:

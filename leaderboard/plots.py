@@ -19,8 +19,10 @@ from typing import NamedTuple
 import numpy as np
 
 from leaderboard.aggregate import (
+    FIXED_MARK,
     GroupKey,
     LeaderboardRow,
+    entry_label,
     group_by_budget,
     group_names,
     sections,
@@ -70,6 +72,7 @@ def task_figures(
     """section anchor -> [its learning curves (one figure per metric), its headline bar
     chart], for the groups with finished runs (a group: a task at one budget)."""
     named = sections(rows)
+    palette = entry_colors(rows)
     figures: dict[str, list[Path]] = {}
     for group, group_rows in group_by_budget(rows).items():
         group_rows = [row for row in group_rows if row.runs]
@@ -77,15 +80,17 @@ def task_figures(
             continue
         anchor = named[group].anchor
         names = group_names(group_rows)
+        colors = {row.key: palette[color_key(row)] for row in group_rows}
         figures[anchor] = [
-            *learning_curves(anchor, group_rows, names, out_dir),
-            headline_bars(anchor, group_rows, names, statistics, out_dir),
+            *learning_curves(anchor, group_rows, names, out_dir, colors),
+            headline_bars(anchor, group_rows, names, statistics, out_dir, colors),
         ]
     return figures
 
 
 def learning_curves(
-    task_id: str, task_rows: list[LeaderboardRow], names: dict[GroupKey, str], out_dir: Path
+    task_id: str, task_rows: list[LeaderboardRow], names: dict[GroupKey, str], out_dir: Path,
+    colors: dict[GroupKey, str],
 ) -> list[Path]:
     """One figure per series (SR, VR, return and cost per episode; return and cost only
     where the task has no success), ``learning_curves_<task_id>_<series>.png``, each with two
@@ -103,7 +108,6 @@ def learning_curves(
     from matplotlib.ticker import EngFormatter
 
     series_of_task = CURVE_SERIES if task_rows[0].task.has_success else CURVE_SERIES[2:]
-    colors = row_colors(task_rows)
     # The reference last: drawn over the others.
     ordered = sorted(task_rows, key=lambda row: row.reference)
     reference = next((row for row in task_rows if row.reference), None)
@@ -241,10 +245,15 @@ def draw_budget_line(axis, rows: list[LeaderboardRow]) -> None:
 
 
 def _budget_label(axis, label: str, value: float, *, horizontal: bool) -> None:
-    axis.annotate(label, (0.99, value) if horizontal else (value, 0.99),
+    """At the right end of a horizontal line; at the foot of a vertical one, since a
+    Pareto panel's points crowd its top (high SR and return). On a pale box, so that
+    points under it do not hide it."""
+    axis.annotate(label, (0.99, value) if horizontal else (value, 0.01),
                   xycoords=("axes fraction", "data") if horizontal else ("data", "axes fraction"),
-                  ha="right", va="bottom" if horizontal else "top",
-                  rotation=0 if horizontal else 90, fontsize=7, color=BUDGET_COLOR)
+                  ha="right", va="bottom", rotation=0 if horizontal else 90, fontsize=7,
+                  color=BUDGET_COLOR,
+                  bbox={"boxstyle": "square,pad=0.1", "facecolor": "white", "alpha": 0.7,
+                        "linewidth": 0})
 
 
 def headline_bars(
@@ -253,6 +262,7 @@ def headline_bars(
     names: dict[GroupKey, str],
     statistics: Statistics,
     out_dir: Path,
+    colors: dict[GroupKey, str],
 ) -> Path:
     """A panel per headline metric: a bar per row at its IQM, error bars its 95% CI.
 
@@ -261,7 +271,6 @@ def headline_bars(
     """
     plt = pyplot()
     metrics = task_rows[0].headline_metrics()
-    colors = row_colors(task_rows)
     panel_width = max(3.5, 0.7 * len(task_rows) + 1.5)
     figure, axes = plt.subplots(
         1, len(metrics), figsize=(panel_width * len(metrics), 4), constrained_layout=True,
@@ -304,10 +313,21 @@ def headline_bars(
     return path
 
 
-def row_colors(task_rows: list[LeaderboardRow]) -> dict[GroupKey, str]:
-    """The same colour for a row in every figure of its task; black for the reference."""
-    others = iter(f"C{index}" for index in range(len(task_rows)))
-    return {row.key: REFERENCE_COLOR if row.reference else next(others) for row in task_rows}
+def color_key(row: LeaderboardRow) -> str:
+    """What keeps one colour: the entry (algorithm and variant), fixed or not, at any budget."""
+    return entry_label(row.key) + (FIXED_MARK if row.fixed else "")
+
+
+def entry_colors(rows: list[LeaderboardRow]) -> dict[str, str]:
+    """color_key -> its colour in every figure of a board (each budget's curves and bars,
+    the Pareto figure), in the order the entries first have runs; black for the reference."""
+    palette: dict[str, str] = {}
+    for row in rows:
+        key = color_key(row)
+        if row.runs and key not in palette:
+            others = sum(colour != REFERENCE_COLOR for colour in palette.values())
+            palette[key] = REFERENCE_COLOR if row.reference else f"C{others}"
+    return palette
 
 
 def _legend_label(row: LeaderboardRow, names: dict[GroupKey, str], seeds: bool = True) -> str:

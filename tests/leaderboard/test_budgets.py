@@ -109,6 +109,21 @@ def test_rows_are_per_budget_and_fixed_entries_are_scored_at_each(store):
         rows[2.0, "sac"].key] == "sac"
 
 
+def test_an_entry_keeps_one_colour_at_every_budget_and_in_every_figure(store):
+    from leaderboard.plots import REFERENCE_COLOR, color_key, entry_colors
+
+    rows = select_protocol_runs(store, BUDGET_PROTOCOL).rows
+    palette = entry_colors(rows)
+    # One colour per entry, not per (entry, budget); fixed entries marked as in the figures.
+    assert sorted(palette) == ["ppo-lag", "random (fixed)", "sac (fixed)", "sac-lag"]
+    assert palette["sac-lag"] == REFERENCE_COLOR
+    others = [colour for key, colour in palette.items() if key != "sac-lag"]
+    assert len(set(others)) == 3 and REFERENCE_COLOR not in others
+    # Every row, at either budget, finds its colour there: the figures look it up so.
+    assert {row.key.budget for row in rows} == {2.0, 4.0}
+    assert all(color_key(row) in palette for row in rows if row.runs)
+
+
 def test_p_values_are_holm_adjusted_within_each_budget(store):
     selection = select_protocol_runs(store, BUDGET_PROTOCOL)
     statistics = row_statistics(selection.rows)
