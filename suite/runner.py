@@ -119,32 +119,34 @@ def execute(
 
 
 def code_version() -> str:
-    """The git commit of the suite (with +dirty), or the package version outside git;
-    with +native-numerics where numerics are not pinned (suite.numerics)."""
+    """The newest git commit of the code a run runs (with +dirty), or the package version
+    outside git; with +native-numerics where numerics are not pinned (suite.numerics)."""
     from suite.numerics import numerics_tag
 
     return _source_version() + numerics_tag()
 
 
-# What the suite writes into its own tree (the committed boards and bench): outputs,
-# not code, so rebuilding a board does not mark the next runs "+dirty".
-OUTPUT_PATHS = ("leaderboard/results", "leaderboard/bench")
+# What a run can depend on: the training code and the pinned dependencies. A commit
+# elsewhere (docs, tests, the board code, the boards and grid parts the suite writes into
+# its own tree) leaves the code version as it was, so a grid's checkpoints, which resume
+# only at their own code version, survive it.
+RUN_PATHS = ("algos", "envs", "suite", "tasks", "pyproject.toml", "constraints.txt",
+             "requirements-safety-gym.txt")
 
 
 SOURCE_ROOT = Path(__file__).resolve().parent.parent
 
 
 def _source_version(root: Path = SOURCE_ROOT) -> str:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True,
+                              check=True, timeout=5).stdout.strip()
+
     try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
-            capture_output=True, text=True, check=True, timeout=5,
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
-             ".", *(f":(exclude){path}" for path in OUTPUT_PATHS)],
-            capture_output=True, text=True, check=True, timeout=5,
-        ).stdout.strip()
+        # The newest commit that changed RUN_PATHS (HEAD where none did).
+        commit = (git("log", "-1", "--format=%h", "--", *RUN_PATHS)
+                  or git("rev-parse", "--short", "HEAD"))
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", *RUN_PATHS)
         return commit + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         from importlib.metadata import PackageNotFoundError, version
