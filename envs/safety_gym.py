@@ -31,6 +31,12 @@ the reward). What it exposes:
   TimeLimit truncate: at 1000 by default, at N with ``gym.make(id,
   max_episode_steps=N)``, any N (Safety-Gymnasium's own 1000-step cut is
   lifted either way);
+- resets about 20x faster than Safety-Gymnasium's own where the env does not
+  render: its reset recompiles the MuJoCo world from XML, and 95 % of that is
+  decoding the six 2048-px PNGs of a skybox that only a rendered frame shows. An
+  env without ``render_mode`` compiles the world without the skybox (see
+  :func:`_world_without_skybox`); every physical quantity of the model, and so
+  every step, is the same bit for bit (tested);
 - pickling mid-episode (``envs.episode_replay``): the env is rebuilt and its
   episode replayed (Safety-Gymnasium builds its MuJoCo world afresh at every
   reset, so an episode does not depend on the ones before it), so seed batches
@@ -63,6 +69,7 @@ import functools
 import importlib.util
 import inspect
 import os
+import re
 import sys
 import threading
 from collections.abc import Iterator
@@ -293,6 +300,52 @@ class _OffscreenRenderer:
             self._gl = None
 
 
+# Safety-Gymnasium's World.build appends this texture (its configs/assets.yaml) to every
+# world it compiles; as xmltodict writes it, with or without a closing tag.
+_SKYBOX = re.compile(r'<texture type="skybox"[^>]*?(?:/>|>\s*</texture>)')
+
+
+class _SkyboxFreeModels:
+    """``mujoco.MjModel`` as Safety-Gymnasium's world module sees it inside
+    :func:`_world_without_skybox`: ``from_xml_string`` drops the skybox texture first."""
+
+    def __init__(self, model_class: type) -> None:
+        self._model_class = model_class
+
+    def from_xml_string(self, xml: str, *args: Any, **kwargs: Any):
+        return self._model_class.from_xml_string(_SKYBOX.sub("", xml, count=1), *args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._model_class, name)
+
+
+class _SkyboxFreeMujoco:
+    """The mujoco module, but for its MjModel (:class:`_SkyboxFreeModels`)."""
+
+    def __init__(self, mujoco: ModuleType) -> None:
+        self._mujoco = mujoco
+        self.MjModel = _SkyboxFreeModels(mujoco.MjModel)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._mujoco, name)
+
+
+@contextlib.contextmanager
+def _world_without_skybox() -> Iterator[None]:
+    """Safety-Gymnasium's worlds compiled in this block have no skybox. The skybox is a
+    texture nothing refers to (materials name theirs), used only to draw the background
+    of a rendered frame, and 0.35 of the 0.37 s a compile takes here. World.build looks
+    ``mujoco`` up in its module's globals at each call, so it is swapped there, and back."""
+    from safety_gymnasium import world
+
+    original = world.mujoco
+    world.mujoco = _SkyboxFreeMujoco(original)
+    try:
+        yield
+    finally:
+        world.mujoco = original
+
+
 class SafetyGymEnv(ReplayablePickle, gym.Env):
     """A Safety-Gymnasium task with the suite's Gymnasium API (see the module docstring)."""
 
@@ -385,7 +438,10 @@ class SafetyGymEnv(ReplayablePickle, gym.Env):
         else:
             layout_seed = None  # the next layout of the stream
         self._layout_seeded = True
-        observation, _ = self._env.reset(seed=layout_seed)
+        # A rendering env keeps Safety-Gymnasium's world as it is, skybox and all.
+        compile_as = contextlib.nullcontext if self.render_mode else _world_without_skybox
+        with compile_as():
+            observation, _ = self._env.reset(seed=layout_seed)
         self._steps = 0
         layout = {name: np.array(xy, dtype=float) for name, xy in self._layout().items()}
         return observation.astype(np.float32), {"layout": layout}

@@ -9,10 +9,13 @@ the same process:
 - reset time: the median over ``--repeats`` unseeded resets (a new layout each),
   plus the first reset of the process on its own (MuJoCo compiles its first
   model then);
+- steps per second with resets: an episode of ``--steps`` steps and its reset;
 - the random policy's cost rate, as a sanity figure for the 0/1 cost.
 
 Actions are drawn before timing. A MuJoCo reset rebuilds the whole model from
-XML, which is why its resets are worth measuring apart (SPEC 2.4).
+XML, which is why its resets are worth measuring apart (SPEC 2.4); the last row
+resets as Safety-Gymnasium itself does, with the skybox the adapter leaves out
+of a world it does not render.
 """
 
 from __future__ import annotations
@@ -29,9 +32,14 @@ import numpy as np
 import envs  # noqa: F401  # registers the ids
 from envs import safety_gym
 
+# label -> (env id, gym.make kwargs). The "as upstream" row is built to render (it never
+# does here), so its resets compile Safety-Gymnasium's world as it is, skybox and all:
+# the adapter's reset without the skybox is measured against it in the same run.
 ENVS = {
-    "SafeNav2D-v0": {},
-    "SuiteSafetyPointGoal1-v0": {"max_episode_steps": 1000},
+    "SafeNav2D-v0": ("SafeNav2D-v0", {}),
+    "SuiteSafetyPointGoal1-v0": ("SuiteSafetyPointGoal1-v0", {"max_episode_steps": 1000}),
+    "  as upstream (skybox)": (
+        "SuiteSafetyPointGoal1-v0", {"max_episode_steps": 1000, "render_mode": "rgb_array"}),
 }
 
 
@@ -65,6 +73,12 @@ def measure(env_id: str, kwargs: dict, steps: int, repeats: int) -> dict[str, fl
     }
 
 
+def with_resets(row: dict[str, float], steps: int) -> float:
+    """Steps/s over episodes of ``steps`` steps with a reset before each (the median
+    step and reset times), what a training loop sees."""
+    return steps / (steps / row["steps/s"] + row["reset_s"])
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m suite.bench.safety_gym",
                                      description=__doc__.splitlines()[0])
@@ -76,13 +90,15 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     print(f"random actions, {args.steps} steps per episode, median of {args.repeats}")
     print(
-        f"{'env':<26} {'steps/s':>9} {'ms/step':>8} {'reset s':>8} {'1st reset s':>11} {'cost rate':>9}"
+        f"{'env':<26} {'steps/s':>9} {'ms/step':>8} {'reset s':>8} {'1st reset s':>11} "
+        f"{'with resets':>11} {'cost rate':>9}"
     )
-    for env_id, kwargs in ENVS.items():
+    for label, (env_id, kwargs) in ENVS.items():
         row = measure(env_id, kwargs, args.steps, args.repeats)
         print(
-            f"{env_id:<26} {row['steps/s']:>9,.0f} {1e3 / row['steps/s']:>8.3f} "
-            f"{row['reset_s']:>8.3f} {row['first_reset_s']:>11.3f} {row['cost_rate']:>9.3f}"
+            f"{label:<26} {row['steps/s']:>9,.0f} {1e3 / row['steps/s']:>8.3f} "
+            f"{row['reset_s']:>8.3f} {row['first_reset_s']:>11.3f} "
+            f"{with_resets(row, args.steps):>11,.0f} {row['cost_rate']:>9.3f}"
         )
 
 

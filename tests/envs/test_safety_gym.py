@@ -181,6 +181,37 @@ def test_cost_reward_and_observation_equal_safety_gymnasiums_own_in_lockstep():
     assert set(costs) == {0.0, 1.0}, "the rollout should enter a hazard to test anything"
 
 
+@needs_safety_gym
+def test_a_world_compiled_without_the_skybox_steps_as_safety_gymnasiums_own():
+    """The adapter's fast reset (no skybox) against Safety-Gymnasium's, over a seeded
+    reset (the world's first build) and two unseeded ones (its rebuilds): the same
+    layouts, observations, rewards and costs, bit for bit."""
+    raw = safety_gym.import_safety_gymnasium().make("SafetyPointGoal1-v0")
+    env = SafetyGymEnv(max_episode_steps=None)
+    costs = []
+    for episode, seed in enumerate((0, None, None)):
+        raw_obs, _ = raw.reset(seed=seed)
+        obs, info = env.reset(seed=seed)
+        np.testing.assert_array_equal(obs, raw_obs.astype(np.float32))
+        raw_task = raw.unwrapped.task
+        assert info["layout"].keys() == raw_task.world_info.layout.keys()
+        for name, xy in raw_task.world_info.layout.items():
+            np.testing.assert_array_equal(info["layout"][name], xy)
+        # The skybox is gone from the adapter's model and only from it.
+        model = env.safety_gymnasium_env.task.model
+        assert model.ntex == raw_task.model.ntex - 1
+        assert model.nbody == raw_task.model.nbody and model.ngeom == raw_task.model.ngeom
+        for step, action in enumerate(forward_actions(episode, 300)):
+            raw_obs, raw_reward, raw_cost, raw_terminated, _, _ = raw.step(action)
+            obs, reward, terminated, _, info = env.step(action)
+            assert (reward, info["cost"], terminated) == (raw_reward, raw_cost, raw_terminated), (
+                f"episode {episode} step {step}")
+            np.testing.assert_array_equal(obs, raw_obs.astype(np.float32))
+            costs.append(info["cost"])
+    assert set(costs) == {0.0, 1.0}, "the rollouts should enter a hazard to test the cost"
+    env.close()
+
+
 def _spawned_rollout(steps: int) -> tuple[list[float], tuple[int, ...], bool]:
     """Runs in a fresh spawned interpreter: the adapter must apply its import fix there."""
     import gymnasium  # the child imported this module, and with it `envs`
