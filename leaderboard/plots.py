@@ -103,7 +103,8 @@ def learning_curves(
     steps, each seed's curve is read at the env steps it had taken when each episode
     ended (its cumulative episode lengths) and averaged on a common grid of
     STEP_GRID_POINTS steps (see :func:`step_curve`). Cost figures show the budget.
-    ``task_id``: the group's section anchor."""
+    ``task_id``: the group's section anchor; ``colors``: each row's, from the board's
+    :func:`entry_colors`."""
     plt = pyplot()
     from matplotlib.ticker import EngFormatter
 
