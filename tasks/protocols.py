@@ -287,6 +287,10 @@ PLANNERS = ProtocolSpec(
 # main board; nav2d-hard 23.5, 3 seeds of the hard board; code 0c5885a), rounded.
 BUDGET_ENTRIES = _entries(
     "ds-ahp-sac/budget",
+    # Its PID form too, as every Lagrangian method has: at d = 16 (seeds 0-4) the plain
+    # multiplier, stepped on early episodes' cost of about 60, peaked at 8.7 on average
+    # and ended at 6.9, ten times the curriculum's 0.7, and SR fell to 0.39.
+    "ds-ahp-sac/budget-pid",
     "sac-lag",
     "sac-lag/pid",
     "sac-lag-single",

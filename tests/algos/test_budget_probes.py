@@ -62,6 +62,12 @@ PROBES = {
          "multiplier_lr": 0.05},
         500, 0.05, ENTROPY_LAM,
     ),
+    "ds-ahp-sac/budget-pid": (
+        DSAHPSAC, DSAHPSACConfig,
+        {**SAC_FAMILY, "tier_capacity": 5000, "reward_window": 200, "safety_weight": "budget",
+         "multiplier": "pid", "pid_kp": 1.0, "pid_ki": 0.05},
+        800, 0.06, ENTROPY_LAM,
+    ),
     # The E-step's lam is the dual of Q_c <= q_c_limit: with one-step episodes q_c_limit
     # is d itself, and the critic's errors move the realised cost a little.
     "cvpo": (

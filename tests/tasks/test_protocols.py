@@ -34,7 +34,7 @@ def test_every_spec_protocol_is_registered():
 
 
 BUDGET_ENTRIES = [
-    "ds-ahp-sac/budget", "sac-lag", "sac-lag/pid", "sac-lag-single",
+    "ds-ahp-sac/budget", "ds-ahp-sac/budget-pid", "sac-lag", "sac-lag/pid", "sac-lag-single",
     "sac-lag-single/study-multiplier", "ppo-lag", "ppo-lag/pid", "cpo", "cvpo",
 ]
 FIXED_ENTRIES = [
