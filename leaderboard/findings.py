@@ -3,14 +3,15 @@
 Per group (a task at one budget), three parts. The settings the runs were
 made under (budget in episodes and env steps, the cost budget, the seeds, the
 code version), read from the runs themselves. The budget: each row's mean
-episode cost against it, whether it binds at all, and which rows keep it
-(feasible seeds) at what SR / return. Then, for a protocol that states the study's claims
-(``tasks.protocols.Claim``), each claim tested against every other row of
-its task with Welch's test, Holm-corrected over the comparisons of one
-claim: it *holds* against a row where the reference is better at the
-corrected 5% level, is *reversed* where the other row is significantly
-better, and is *not shown* otherwise. A claim the runs do not support is
-reported as such: that is the board's job.
+episode cost against it, whether it binds at all, which rows keep it
+(feasible seeds) at what SR / return, and each multiplier variant against the
+form it changes (the PID form, the study's multiplier settings). Then, for a
+protocol that states the study's claims (``tasks.protocols.Claim``), each
+claim tested against every other row of its task with Welch's test,
+Holm-corrected over the comparisons of one claim: it *holds* against a row
+where the reference is better at the corrected 5% level, is *reversed* where
+the other row is significantly better, and is *not shown* otherwise. A claim
+the runs do not support is reported as such: that is the board's job.
 """
 
 from __future__ import annotations
@@ -131,6 +132,48 @@ def feasible_sentence(rows: Sequence[LeaderboardRow]) -> str | None:
     return text
 
 
+# A variant that changes only how a multiplier moves -> the form it changes (the
+# variant names of algos/__init__.py: LAGRANGIAN_VARIANTS and DS-AHP-SAC's budget forms).
+MULTIPLIER_FORMS = {"pid": "default", "study-multiplier": "default", "budget-pid": "budget"}
+
+
+def multiplier_form_sentence(rows: Sequence[LeaderboardRow]) -> str | None:
+    """Each multiplier variant of the group against the form it changes: feasible seeds,
+    SR (where the task has success), return, and lam's peak and time at its clip, with
+    Welch's p on SR (return where there is no success) per pair. Where the study's
+    settings (lr 0.01, clip 1.5) stand beside the default, this is the board's reading of
+    the study's claim that SAC-Lag collapses at its clip."""
+    entries = {(row.key.algorithm, row.key.variant): row for row in rows
+               if row.runs and not row.fixed}
+    names = group_names(list(rows))
+    has_success = rows[0].task.has_success
+    metric = "sr" if has_success else "return"
+
+    def describe(row: LeaderboardRow) -> str:
+        text = f"{names[row.key]} {feasible_cell(row)} feasible"
+        if has_success:
+            text += f", SR {row.summary('sr').mean:.2f}"
+        text += f", return {row.summary('return').mean:.1f}"
+        peak, at_clip = row.summary("lam_max").mean, row.summary("lam_clip_fraction").mean
+        if not math.isnan(peak):
+            text += f", λ peak {peak:.2f}"
+        if not math.isnan(at_clip):
+            text += f" ({at_clip:.0%} of training at its clip)"
+        return text
+
+    pairs = []
+    for (algorithm, variant), row in entries.items():
+        base = entries.get((algorithm, MULTIPLIER_FORMS.get(variant, "")))
+        if base is None:
+            continue
+        _, _, p_value = welch_t_test(base.values(metric), row.values(metric))
+        pairs.append(f"{describe(row)}, against {describe(base)} "
+                     f"({METRIC_WORDS[metric]} Welch p {_p(p_value)})")
+    if not pairs:
+        return None
+    return "Multiplier forms against the form they change: " + "; ".join(pairs) + "."
+
+
 def claim_comparisons(
     claim: Claim, rows: Sequence[LeaderboardRow]
 ) -> list[Comparison]:
@@ -197,7 +240,9 @@ def findings(
     can test."""
     paragraphs = [settings_sentence(rows)]
     paragraphs += [
-        sentence for sentence in (budget_sentence(rows), feasible_sentence(rows)) if sentence
+        sentence for sentence in (
+            budget_sentence(rows), feasible_sentence(rows), multiplier_form_sentence(rows)
+        ) if sentence
     ]
     testable = [
         claim for claim in claims

@@ -124,6 +124,35 @@ def test_an_entry_keeps_one_colour_at_every_budget_and_in_every_figure(store):
     assert all(color_key(row) in palette for row in rows if row.runs)
 
 
+def test_a_multiplier_variant_is_read_against_the_form_it_changes(tmp_path):
+    from leaderboard.findings import multiplier_form_sentence
+
+    protocol = ProtocolSpec(
+        id="tiny-forms", tasks=("nav2d",),
+        entries=(Entry("sac-lag"), Entry("sac-lag", "pid"), Entry("ppo-lag", "study-multiplier")),
+        seeds=(0, 1), reference=Entry("sac-lag"), episodes=6,
+        budgets=(Budgets("nav2d", (4.0,), headline=4.0),),
+    )
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        for job in protocol.jobs():
+            resolved = resolve(job)
+            pid = job.variant == "pid"  # keeps d = 4 and succeeds; sac-lag does neither
+            write_run(
+                store, resolved.key, task_to_dict(resolved.task), [pid or job.seed == 0] * 6,
+                [(3.0 if pid else 6.0) + job.seed] * 6, returns=[10.0 + job.seed] * 6,
+                diagnostics=None if pid else LAMBDA,
+            )
+        rows = select_protocol_runs(store, protocol).rows
+    sentence = multiplier_form_sentence(rows)
+    assert sentence.startswith(
+        "Multiplier forms against the form they change: sac-lag/pid 2/2 feasible, SR 1.00, "
+        "return 10.5, against sac-lag 0/2 feasible, SR 0.50, return 10.5, λ peak 2.00 "
+        "(33% of training at its clip) (SR Welch p "
+    )
+    # ppo-lag/study-multiplier has no default form on this board: no pair.
+    assert "ppo-lag" not in sentence and sentence.count("against") == 2
+
+
 def test_p_values_are_holm_adjusted_within_each_budget(store):
     selection = select_protocol_runs(store, BUDGET_PROTOCOL)
     statistics = row_statistics(selection.rows)
