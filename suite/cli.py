@@ -178,7 +178,8 @@ def _add_selection(parser: argparse.ArgumentParser, *, required: bool = True) ->
                         "module:SPEC, a TaskSpec of your own")
     parser.add_argument("--algo", help="algorithm id(s), comma-separated, or module:Class, an "
                         "algorithm class of your own")
-    parser.add_argument("--variant", default="default", help="named variant(s) of the algorithm")
+    parser.add_argument("--variant", default="default",
+                        help="named variant(s) of the algorithm (or name one as --algo ALGO/VARIANT)")
     parser.add_argument("--seeds", help="e.g. 0-4 or 0,2,5 (default: the task's or protocol's)")
     parser.add_argument("--episodes", type=int, help="episode budget (default: the task's)")
     parser.add_argument("--cost-limit", metavar="D",
@@ -226,11 +227,25 @@ def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
     jobs = [
         Job(task_id, algorithm, seed, variant, args.episodes, overrides, cost_limit)
         for task_id in _split(args.task)
-        for algorithm in _split(args.algo)
-        for variant in _split(args.variant)
+        for algorithm, variant in _algorithm_variants(args.algo, args.variant)
         for seed in (explicit_seeds if explicit_seeds is not None else TASKS.get(task_id).seeds)
     ]
     return "jobs", jobs
+
+
+def _algorithm_variants(algo: str, variants: str) -> list[tuple[str, str]]:
+    """(algorithm, variant) per --algo name: 'ds-ahp-sac/budget' names its variant as the
+    protocols and boards do; a plain name takes each of --variant's."""
+    pairs = []
+    for name in _split(algo):
+        algorithm, slash, variant = name.partition("/")
+        if not slash or ":" in name:  # a plugin's module:Class is named whole
+            pairs += [(name, variant) for variant in _split(variants)]
+        elif variants != "default":
+            raise SuiteError(f"--algo {name} names its variant already; drop --variant {variants}")
+        else:
+            pairs.append((algorithm, variant))
+    return pairs
 
 
 def command_list() -> None:

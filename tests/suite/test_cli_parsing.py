@@ -31,6 +31,9 @@ def test_malformed_override():
         (["run", "--task", "nav2d", "--algo", "sax"], "unknown algorithm 'sax'"),
         (["run", "--task", "nav2d", "--algo", "random", "--seeds", "0-x"], "malformed seed range"),
         (["run", "--task", "nav2d", "--algo", "random", "--variant", "nope"], "unknown variant 'nope'"),
+        (["run", "--task", "nav2d", "--algo", "ds-ahp-sac/nope"], "unknown variant 'nope'"),
+        (["run", "--task", "nav2d", "--algo", "ds-ahp-sac/budget", "--variant", "no-ahp"],
+         "names its variant already; drop --variant no-ahp"),
         (["run", "--task", "nav2d", "--algo", "random", "--set", "foo=1"], "unknown config key(s) foo"),
         (["run", "--task", "nav2d", "--algo", "random", "--episodes", "0"], "--episodes must be at least 1"),
         (["run", "--task", "nav2d", "--algo", "random", "--bogus"], "unrecognized arguments: --bogus"),
@@ -54,3 +57,14 @@ def test_unwritable_database_path(tmp_path, capsys):
     argv = ["run", "--task", "nav2d", "--algo", "random", "--episodes", "1", "--db", str(blocker / "r.db")]
     assert main(argv) == 2
     assert "cannot open the results database" in capsys.readouterr().err
+
+
+def test_an_algo_names_its_variant_as_the_boards_do(tmp_path, capsys):
+    db = str(tmp_path / "r.db")
+    argv = ["run", "--task", "nav2d", "--seeds", "0", "--dry-run", "--db", db, "--algo"]
+    assert main([*argv, "ds-ahp-sac/budget-pid,sac"]) == 0
+    named = capsys.readouterr().out
+    assert main([*argv, "ds-ahp-sac", "--variant", "budget-pid"]) == 0
+    with_flag = capsys.readouterr().out
+    assert "nav2d ds-ahp-sac/budget-pid seed 0" in named and "nav2d sac seed 0" in named
+    assert "nav2d ds-ahp-sac/budget-pid seed 0" in with_flag
