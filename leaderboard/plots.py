@@ -10,6 +10,7 @@ the Pareto figure.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -323,11 +324,11 @@ def entry_colors(rows: list[LeaderboardRow]) -> dict[str, str]:
     """color_key -> its colour in every figure of a board (each budget's curves and bars,
     the Pareto figure), in the order the entries first have runs; black for the reference."""
     palette: dict[str, str] = {}
+    others = (f"C{index}" for index in itertools.count())
     for row in rows:
         key = color_key(row)
         if row.runs and key not in palette:
-            others = sum(colour != REFERENCE_COLOR for colour in palette.values())
-            palette[key] = REFERENCE_COLOR if row.reference else f"C{others}"
+            palette[key] = REFERENCE_COLOR if row.reference else next(others)
     return palette
 
 
