@@ -117,7 +117,9 @@ def build_protocol_leaderboard(
         protocol.description,
         (
             f"Entries: {', '.join(entry.label for entry in protocol.entries)}; "
-            f"seeds {format_seeds(protocol.seeds)}; {budget}; "
+            # A budget protocol's seeds differ per budget: its budgets line gives them.
+            + ("" if protocol.budgets else f"seeds {format_seeds(protocol.seeds)}; ")
+            + f"{budget}; "
             f"p-values against {protocol.reference.label}"
             + (" at each budget" if protocol.budgets else "")
             + ", Holm-adjusted over its comparisons."
@@ -265,7 +267,9 @@ def _budgets_intro(protocol: ProtocolSpec) -> str:
     if protocol.fixed_entries:
         text += (
             f" Fixed entries ({', '.join(entry.label for entry in protocol.fixed_entries)}) "
-            "run once at each task's own limit and are scored at every budget, marked (fixed)."
+            f"run once at each task's own limit (seeds "
+            f"{format_seeds(protocol.budget_seeds(protocol.tasks[0], None))}) and are scored "
+            "at every budget, marked (fixed)."
         )
     return text
 

@@ -186,6 +186,9 @@ def test_the_budget_board_has_a_table_per_budget_with_feasibility_and_ranking(tm
     assert "## nav2d, d = 2/ep" in text and "## nav2d, d = 4/ep" in text
     assert FEASIBLE_RULE in text
     assert "Budgets (episode cost ≤ d per episode): nav2d 2, 4 (headline, seeds 0-2)" in text
+    assert "at each task's own limit (seeds 0-2)" in text
+    entries_line = next(line for line in text.splitlines() if line.startswith("Entries:"))
+    assert "seeds" not in entries_line  # a budget protocol's seeds differ per budget
     assert "| sac (fixed) | 3 | 6 | d = 2/ep | 0/3 |" in text
     assert "| sac (fixed) | 3 | 6 | d = 4/ep | 2/3 |" in text
     assert "| sac-lag | 3 | 6 | d = 4/ep | 2/3 |" in text
