@@ -233,11 +233,55 @@ def claim_sentence(claim: Claim, rows: Sequence[LeaderboardRow]) -> str | None:
     )
 
 
+def reference_sentence(rows: Sequence[LeaderboardRow]) -> str | None:
+    """For a group with no claim to test (a sweep of one method's settings): per headline
+    metric, the rows that differ from the reference by the headline table's tests (Welch,
+    Holm over each metric's comparisons, at ALPHA), or that none does."""
+    reference = next((row for row in rows if row.reference and row.runs), None)
+    if reference is None:
+        return None
+    name = group_names(list(rows))[reference.key]
+    metrics = reference.headline_metrics()
+    parts, tested = [], False
+    for metric in metrics:
+        comparisons = claim_comparisons(Claim(metric, "higher", ""), rows)
+        tested = tested or any(not math.isnan(c.p_holm) for c in comparisons)
+        digits = DIGITS.get(metric, 3)
+        significant = [c for c in comparisons if not math.isnan(c.p_holm)
+                       and c.p_holm <= ALPHA and c.other_mean != c.reference_mean]
+        sides = []
+        for side, members in (
+            ("higher", [c for c in significant if c.other_mean > c.reference_mean]),
+            ("lower", [c for c in significant if c.other_mean < c.reference_mean]),
+        ):
+            if members:
+                sides.append(f"{side} for " + ", ".join(
+                    f"{c.other} {c.other_mean:.{digits}f} (p {_p(c.p_holm)})" for c in members
+                ))
+        if sides:
+            reference_mean = comparisons[0].reference_mean
+            mark = SPURIOUS_MARK if reference.spuriously_safe(metric) else ""
+            parts.append(f"{METRIC_WORDS[metric]} ({name}{mark} {reference_mean:.{digits}f}) "
+                         + "; ".join(sides))
+    if not tested:
+        return None
+    words = ", ".join(METRIC_WORDS[metric] for metric in metrics)
+    if not parts:
+        return (
+            f"Against {name}, no row differs in {words} at {ALPHA:g} with these seeds "
+            "(the headline table's Welch tests, Holm-corrected per metric)."
+        )
+    return (
+        f"Against {name}, by the headline table's Welch tests (Holm-corrected per metric, at "
+        f"{ALPHA:g}; any row not named does not differ): " + "; ".join(parts) + "."
+    )
+
+
 def findings(
     claims: Sequence[Claim], rows: Sequence[LeaderboardRow]
 ) -> list[str]:
     """The paragraphs of a group's findings: its settings, its budget, then every claim it
-    can test."""
+    can test (or, where it has none, how its rows differ from the reference)."""
     paragraphs = [settings_sentence(rows)]
     paragraphs += [
         sentence for sentence in (
@@ -256,6 +300,8 @@ def findings(
             "with these seeds):"
         )
         paragraphs += sentences
+    elif not claims and (sentence := reference_sentence(rows)):
+        paragraphs.append(sentence)
     return paragraphs
 
 

@@ -12,6 +12,7 @@ from leaderboard.findings import (
     claim_comparisons,
     claim_sentence,
     feasible_sentence,
+    reference_sentence,
 )
 from suite.store import ResultsStore
 from tasks import nav2d
@@ -86,6 +87,12 @@ def test_a_protocol_board_states_its_settings_and_tests_its_claims(tmp_path):
     assert claims and all("random" not in line for line in claims)
     html = board.html.read_text(encoding="utf-8")
     assert "<h3>What the runs show</h3>" in html and "Claim: ds-ahp-sac" in html
+    # Where a board has claims they speak; one without says how rows differ from its ref.
+    assert "\nAgainst ds-ahp-sac" not in text
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        unclaimed = dataclasses.replace(protocol, claims=())
+        text = build_protocol_leaderboard(store, unclaimed, tmp_path / "sweep").text
+    assert "\nAgainst ds-ahp-sac" in text and "Claim:" not in text
 
 
 def _budget_row(algorithm: str, costs, budget=16.0, returns=None, feasible=None) -> LeaderboardRow:
@@ -128,6 +135,46 @@ def test_the_feasible_sentence_names_who_meets_the_budget_and_at_what_reward():
         "half 1/2 seeds, SR 0.50, return 21.0; cheap 2/2 seeds, SR 0.50, return 6.0. "
         "Do not: greedy 1/3 feasible seeds."
     )
+
+
+def _headline_row(algorithm: str, sr, vr, cost, reference: bool = False) -> LeaderboardRow:
+    runs = [RunScore(run=None, episodes=[], metrics={"sr": s, "vr": v, "cost": c})
+            for s, v, c in zip(sr, vr, cost)]
+    return LeaderboardRow(GroupKey("nav2d", algorithm, "default", "hash"), nav2d.NAV2D, runs,
+                          reference)
+
+
+SWEEP = [
+    _headline_row("ours", [0.80, 0.85, 0.82, 0.84], [0.30, 0.32, 0.31, 0.29],
+                  [20.0, 22.0, 21.0, 19.0], reference=True),
+    _headline_row("bolder", [0.99, 1.00, 0.995, 0.99], [0.40, 0.41, 0.43, 0.42],
+                  [19.0, 23.0, 20.0, 22.0]),
+    _headline_row("alike", [0.78, 0.88, 0.80, 0.86], [0.28, 0.33, 0.30, 0.31],
+                  [18.0, 23.0, 21.0, 20.0]),
+]
+
+
+def _p_text(p_value: float) -> str:
+    return "<0.001" if p_value < 0.001 else f"{p_value:.3f}"
+
+
+def test_a_board_without_claims_says_which_rows_differ_from_its_reference():
+    sentence = reference_sentence(SWEEP)
+    sr = claim_comparisons(Claim("sr", "higher", ""), SWEEP)[0]
+    vr = claim_comparisons(Claim("vr", "higher", ""), SWEEP)[0]
+    assert sr.p_holm <= 0.05 and vr.p_holm <= 0.05  # bolder differs in SR and VR, not cost
+    assert sentence == (
+        "Against ours, by the headline table's Welch tests (Holm-corrected per metric, at "
+        "0.05; any row not named does not differ): "
+        f"SR (ours 0.83) higher for bolder 0.99 (p {_p_text(sr.p_holm)}); "
+        f"VR (ours 0.305) higher for bolder 0.415 (p {_p_text(vr.p_holm)})."
+    )
+    alike = [SWEEP[0], SWEEP[2]]
+    assert reference_sentence(alike) == (
+        "Against ours, no row differs in SR, VR, cost/ep at 0.05 with these seeds (the "
+        "headline table's Welch tests, Holm-corrected per metric)."
+    )
+    assert reference_sentence(SWEEP[1:]) is None  # no reference row
 
 
 def test_a_claim_must_say_which_way_is_better():

@@ -39,7 +39,7 @@ COMMITTED = ROOT / "leaderboard" / "results"
 # for the all-runs board at the top). Add a board here when its records are committed: the
 # test below then rebuilds it from them and compares every file. A big board can be
 # pytest.param("budget", marks=pytest.mark.slow).
-BOARDS_WITH_RECORDS: tuple = ("planners", "main")
+BOARDS_WITH_RECORDS: tuple = ("planners", "main", "lambda")
 
 # What the algorithms report beside what the board reads: not kept in the records.
 UNREAD_DIAGNOSTICS = {"q_mean": 1.5, "entropy": -0.25}
