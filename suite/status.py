@@ -9,6 +9,10 @@ A job is
 - ``interrupted``: its `suite run` stopped; the next run resumes it from its
   checkpoint, or restarts it;
 - ``missing``: never started.
+
+The summary line gives the worker time the done jobs took: a run's wall time, where
+seeds trained together in a batch each its share of the batch's (their sum is what the
+grid cost one worker; divide by the workers for wall time).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 from suite.checkpoints import CheckpointDir
+from suite.progress import format_duration
 from suite.runner import Job, ResolvedJob
 from suite.store import ResultsStore, RunRow
 
@@ -35,6 +40,7 @@ class JobStatus:
     episodes_done: int | None = None  # of a running job
     checkpoint_episodes: int | None = None  # where an interrupted job would resume
     error: str | None = None  # the last line of a failed job's traceback
+    worker_seconds: float | None = None  # of a done job (see worker_seconds())
 
 
 def job_statuses(
@@ -60,6 +66,7 @@ def job_statuses(
                 episodes_done=row.episodes_done if row is not None else None,
                 checkpoint_episodes=resume_at,
                 error=_last_line(row.error) if row is not None and row.error else None,
+                worker_seconds=worker_seconds(row) if state == "done" else None,
             )
         )
     return statuses
@@ -76,6 +83,16 @@ def run_state(row: RunRow | None, now: float | None = None) -> str:
     if stale or _driver_gone(row.driver):
         return "interrupted"
     return "queued" if row.episodes_done is None else "running"
+
+
+def worker_seconds(row: RunRow) -> float | None:
+    """A finished run's worker time: its wall time, or its share of its seed batch's (a
+    batch's members all record the batch's wall time)."""
+    if row.wall_seconds is None:
+        return None
+    prefix = "seed-batch of "
+    members = row.execution[len(prefix):] if (row.execution or "").startswith(prefix) else "1"
+    return row.wall_seconds / int(members)
 
 
 def _driver_gone(driver: str | None) -> bool:
@@ -100,7 +117,10 @@ def _last_line(text: str) -> str:
 def render_statuses(statuses: list[JobStatus], title: str) -> str:
     """A summary line, then one line per job that is not done."""
     counts = Counter(status.state for status in statuses)
-    summary = ", ".join(f"{counts[state]} {state}" for state in STATES if counts[state])
+    timed = [status.worker_seconds for status in statuses if status.worker_seconds is not None]
+    took = {"done": f" ({format_duration(sum(timed))} of worker time)"} if timed else {}
+    summary = ", ".join(f"{counts[state]} {state}{took.get(state, '')}"
+                        for state in STATES if counts[state])
     lines = [f"{title}: {len(statuses)} job(s): {summary or 'none'}"]
     for status in statuses:
         if status.state == "done":

@@ -4,7 +4,7 @@ import time
 
 from suite.config import config_to_dict
 from suite.runner import Job, resolve, task_to_dict
-from suite.status import STALE_SECONDS, job_statuses, render_statuses
+from suite.status import STALE_SECONDS, job_statuses, render_statuses, worker_seconds
 from suite.store import ResultsStore
 
 
@@ -31,8 +31,21 @@ def test_states_from_rows_heartbeats_and_the_driver(tmp_path):
         later = job_statuses(jobs, store, now=now + STALE_SECONDS + 1)
         assert [status.state for status in later[:2]] == ["interrupted", "interrupted"]
         text = render_statuses(statuses, "jobs")
-        assert text.splitlines()[0] == "jobs: 5 job(s): 1 done, 1 failed, 1 running, 1 queued, 1 missing"
+        assert text.splitlines()[0] == ("jobs: 5 job(s): 1 done (0:01 of worker time), 1 failed, "
+                                        "1 running, 1 queued, 1 missing")
         assert "running     nav2d random seed 0 (3/4 episodes)" in text
+
+
+def test_worker_time_shares_a_seed_batch_among_its_seeds(tmp_path):
+    jobs = [resolve(Job("nav2d", "random", seed, episodes=4)) for seed in range(4)]
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        for item in jobs[:3]:  # a batch of 3 that took 600 s
+            store.finish_run(_start(store, item), [], [], wall_seconds=600.0, env_steps=0,
+                             execution="seed-batch of 3")
+        store.finish_run(_start(store, jobs[3]), [], [], wall_seconds=90.0, env_steps=0)
+        assert [worker_seconds(store.find(item.key)) for item in jobs] == [200.0] * 3 + [90.0]
+        first_line = render_statuses(job_statuses(jobs, store), "jobs").splitlines()[0]
+    assert first_line == "jobs: 4 job(s): 4 done (11:30 of worker time)"
 
 
 def test_a_run_whose_driver_process_is_gone_is_interrupted(tmp_path):
