@@ -10,9 +10,11 @@ A job is
   checkpoint, or restarts it;
 - ``missing``: never started.
 
-The summary line gives the worker time the done jobs took: a run's wall time, where
-seeds trained together in a batch each its share of the batch's (their sum is what the
-grid cost one worker; divide by the workers for wall time).
+The summary line gives the worker time the done jobs took: a run's wall time, and for
+seeds trained together in a batch each one's wall time over the batch size. A batch
+runs until its longest member ends, so where its members end at different times this
+undercounts it (by a tenth in the budget grid's SAC-Lag batches): a lower bound of what
+the grid cost one worker (divide by the workers for wall time).
 """
 
 from __future__ import annotations
@@ -86,8 +88,8 @@ def run_state(row: RunRow | None, now: float | None = None) -> str:
 
 
 def worker_seconds(row: RunRow) -> float | None:
-    """A finished run's worker time: its wall time, or its share of its seed batch's (a
-    batch's members all record the batch's wall time)."""
+    """A finished run's worker time: its wall time, or in a seed batch its wall time (the
+    batch's until this member ended) over the batch size."""
     if row.wall_seconds is None:
         return None
     prefix = "seed-batch of "
