@@ -14,7 +14,11 @@ The summary line gives the worker time the done jobs took: a run's wall time, an
 seeds trained together in a batch each one's wall time over the batch size. A batch
 runs until its longest member ends, so where its members end at different times this
 undercounts it (by a tenth in the budget grid's SAC-Lag batches): a lower bound of what
-the grid cost one worker (divide by the workers for wall time).
+the grid cost one worker (divide by the workers for wall time). It then estimates the
+worker time the jobs not done still need: the episodes each has left at the worker
+seconds per episode of the done runs of its task, algorithm and variant (or of its task
+and algorithm; on a task with none, of the algorithm elsewhere, scaled by the tasks'
+episode step caps), a rough guide where budgets and seeds change episode lengths.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ class JobStatus:
     checkpoint_episodes: int | None = None  # where an interrupted job would resume
     error: str | None = None  # the last line of a failed job's traceback
     worker_seconds: float | None = None  # of a done job (see worker_seconds())
+    estimate_seconds: float | None = None  # worker time a job not done still needs
 
 
 def job_statuses(
@@ -53,6 +58,7 @@ def job_statuses(
 ) -> list[JobStatus]:
     now = time.time() if now is None else now
     checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
+    rates = _Rates(store.runs(status="done"))
     statuses = []
     for item in resolved:
         row = store.find(item.key)
@@ -60,6 +66,10 @@ def job_statuses(
         resume_at = None
         if checkpoints is not None and state in ("interrupted", "running", "queued", "missing"):
             resume_at = checkpoints.episodes(item.key)
+        estimate = None
+        if state != "done":
+            reached = (row.episodes_done if state == "running" else resume_at) or 0
+            estimate = rates.estimate(item, max(item.task.episodes - reached, 0))
         statuses.append(
             JobStatus(
                 job=item.job,
@@ -69,6 +79,7 @@ def job_statuses(
                 checkpoint_episodes=resume_at,
                 error=_last_line(row.error) if row is not None and row.error else None,
                 worker_seconds=worker_seconds(row) if state == "done" else None,
+                estimate_seconds=estimate,
             )
         )
     return statuses
@@ -97,6 +108,44 @@ def worker_seconds(row: RunRow) -> float | None:
     return row.wall_seconds / int(members)
 
 
+class _Rates:
+    """Worker seconds per training episode of the done runs, by (task, algorithm, variant)
+    and (task, algorithm); on a task with none, the algorithm's (and variant's) seconds
+    per episode step cap on other tasks, times this task's cap (costs go with steps)."""
+
+    def __init__(self, done: list[RunRow]) -> None:
+        self._totals: dict[tuple, list[float]] = {}
+        for row in done:
+            seconds = worker_seconds(row)
+            cap = row.task_spec.get("max_episode_steps")
+            if seconds is None or row.episodes_budget <= 0 or not cap:
+                continue
+            key = row.key
+            for group, units in (
+                ((key.task, key.algorithm, key.variant), row.episodes_budget),
+                ((key.task, key.algorithm), row.episodes_budget),
+                (("any task", key.algorithm, key.variant), row.episodes_budget * cap),
+                (("any task", key.algorithm), row.episodes_budget * cap),
+            ):
+                total = self._totals.setdefault(group, [0.0, 0.0])
+                total[0] += seconds
+                total[1] += units
+
+    def _rate(self, group: tuple) -> float | None:
+        total = self._totals.get(group)
+        return None if total is None else total[0] / total[1]
+
+    def estimate(self, item: ResolvedJob, episodes_left: int) -> float | None:
+        key = item.key
+        for group in ((key.task, key.algorithm, key.variant), (key.task, key.algorithm)):
+            if (rate := self._rate(group)) is not None:
+                return rate * episodes_left
+        for group in (("any task", key.algorithm, key.variant), ("any task", key.algorithm)):
+            if (rate := self._rate(group)) is not None:
+                return rate * episodes_left * item.task.max_episode_steps
+        return None
+
+
 def _driver_gone(driver: str | None) -> bool:
     """True when the run's `suite run` was on this host and its process is gone."""
     host, _, pid = (driver or "").rpartition(":")
@@ -123,6 +172,12 @@ def render_statuses(statuses: list[JobStatus], title: str) -> str:
     took = {"done": f" ({format_duration(sum(timed))} of worker time)"} if timed else {}
     summary = ", ".join(f"{counts[state]} {state}{took.get(state, '')}"
                         for state in STATES if counts[state])
+    left = [status for status in statuses if status.state != "done"]
+    if left and any(status.estimate_seconds is not None for status in left):
+        unknown = sum(status.estimate_seconds is None for status in left)
+        estimate = sum(status.estimate_seconds or 0.0 for status in left)
+        summary += (f"; about {format_duration(estimate)} of worker time left at the done "
+                    "runs' rates" + (f" ({unknown} job(s) with none to go by)" if unknown else ""))
     lines = [f"{title}: {len(statuses)} job(s): {summary or 'none'}"]
     for status in statuses:
         if status.state == "done":

@@ -2,6 +2,8 @@
 
 import time
 
+import pytest
+
 from suite.config import config_to_dict
 from suite.runner import Job, resolve, task_to_dict
 from suite.status import STALE_SECONDS, job_statuses, render_statuses, worker_seconds
@@ -31,8 +33,10 @@ def test_states_from_rows_heartbeats_and_the_driver(tmp_path):
         later = job_statuses(jobs, store, now=now + STALE_SECONDS + 1)
         assert [status.state for status in later[:2]] == ["interrupted", "interrupted"]
         text = render_statuses(statuses, "jobs")
+        # 0.25 s per episode from the done run: 1 + 4 + 4 + 4 episodes left.
         assert text.splitlines()[0] == ("jobs: 5 job(s): 1 done (0:01 of worker time), 1 failed, "
-                                        "1 running, 1 queued, 1 missing")
+                                        "1 running, 1 queued, 1 missing; about 0:03 of worker "
+                                        "time left at the done runs' rates")
         assert "running     nav2d random seed 0 (3/4 episodes)" in text
 
 
@@ -46,6 +50,25 @@ def test_worker_time_shares_a_seed_batch_among_its_seeds(tmp_path):
         assert [worker_seconds(store.find(item.key)) for item in jobs] == [200.0] * 3 + [90.0]
         first_line = render_statuses(job_statuses(jobs, store), "jobs").splitlines()[0]
     assert first_line == "jobs: 4 job(s): 4 done (11:30 of worker time)"
+
+
+def test_the_worker_time_left_goes_by_the_done_runs_rates(tmp_path):
+    done = [resolve(Job("nav2d", "random", seed, episodes=4)) for seed in range(2)]
+    same = resolve(Job("nav2d", "random", 2, episodes=4))
+    longer = resolve(Job("point-goal1-full", "random", 0, episodes=4))  # 1000-step episodes
+    unknown = resolve(Job("nav2d", "sac", 0, episodes=4))
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        for item, seconds in zip(done, (6.0, 10.0)):  # 2 s per episode on nav2d
+            store.finish_run(_start(store, item), [], [], wall_seconds=seconds, env_steps=0)
+        statuses = job_statuses([*done, same, longer, unknown], store)
+    # The same task: 4 episodes at 2 s. Another task: by the step caps, 1000 against 300.
+    estimates = [status.estimate_seconds for status in statuses[2:4]]
+    assert estimates == pytest.approx([8.0, 8.0 * 1000 / 300])
+    assert statuses[4].estimate_seconds is None  # no done run of sac anywhere
+    assert render_statuses(statuses, "jobs").splitlines()[0] == (
+        "jobs: 5 job(s): 2 done (0:16 of worker time), 3 missing; about 0:35 of worker time "
+        "left at the done runs' rates (1 job(s) with none to go by)"
+    )
 
 
 def test_a_run_whose_driver_process_is_gone_is_interrupted(tmp_path):
