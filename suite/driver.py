@@ -20,6 +20,7 @@ from suite.metrics import run_metrics
 from suite.planning import describe, plan_units
 from suite.progress import RunProgress
 from suite.runner import Job, ResolvedJob, code_version, task_to_dict
+from suite.status import WorkRates
 from suite.store import ResultsStore
 from suite.types import EpisodeRecord
 
@@ -76,8 +77,10 @@ def run_jobs(
         progress.message(
             f"{len(summary.skipped)} run(s) already in {store.path} are done; not running them again"
         )
+    rates = WorkRates(store.runs(status="done"))
     for item, _ in pending.values():
-        progress.add(item.job, item.task.episodes, has_success=item.task.has_success)
+        progress.add(item.job, item.task.episodes, has_success=item.task.has_success,
+                     seconds_per_episode=rates.per_episode(item))
     # Heartbeats of every unfinished job of this grid (queued ones too, with no
     # episodes yet), so `suite status` tells a live grid from an interrupted one.
     episodes_done: dict[Job, int | None] = {job: None for job in pending}

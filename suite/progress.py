@@ -1,7 +1,8 @@
 """The live progress display of `suite run`.
 
 One line for the grid (jobs done, running, failed and left, with an ETA from
-the episodes done so far) and one bar per running job (episodes, recent SR/VR
+the episodes done so far, each weighed by what an episode of its job costs where the
+store's done runs tell it) and one bar per running job (episodes, recent SR/VR
 or return/cost rate, steps per second). A job's bar appears with its first
 episode and goes when it ends, so a 35-job grid shows only what is running.
 Into a log file or a pipe (no terminal) the same facts come as plain lines.
@@ -59,6 +60,7 @@ class RunProgress:
         self._totals: dict[Job, int] = {}
         self._done_episodes: dict[Job, int] = {}
         self._has_success: dict[Job, bool] = {}
+        self._episode_cost: dict[Job, float | None] = {}  # worker seconds, where known
         self._finished = self._failed = 0
         self._start = time.monotonic()
         self._first_done: dict[Job, int] = {}  # episodes a resumed job had before this start
@@ -72,10 +74,16 @@ class RunProgress:
 
     # --- the grid ---
 
-    def add(self, job: Job, episodes: int, *, has_success: bool = True) -> None:
+    def add(
+        self, job: Job, episodes: int, *, has_success: bool = True,
+        seconds_per_episode: float | None = None,
+    ) -> None:
         """A job to run. ``has_success`` False (no goal): show recent return and cost
-        rate, not SR / VR."""
+        rate, not SR / VR. ``seconds_per_episode``: what one of its episodes is expected
+        to cost (:class:`suite.status.WorkRates`), so the ETA weighs a CVPO episode above
+        a PPO one; None: the mean of the jobs that have one."""
         self._totals[job] = episodes
+        self._episode_cost[job] = seconds_per_episode
         self._done_episodes[job] = 0
         self._has_success[job] = has_success
         self._recent[job] = deque(maxlen=RECENT_EPISODES)
@@ -100,10 +108,16 @@ class RunProgress:
         return len(self._ids)
 
     def eta_seconds(self) -> float | None:
-        """Wall time left at the rate of the episodes done since the start; None until
-        one is done. Jobs differ in speed, so it firms up as the grid goes."""
-        done = sum(self._done_episodes[job] - self._first_done.get(job, 0) for job in self._totals)
-        left = sum(self._totals[job] - self._done_episodes[job] for job in self._totals)
+        """Wall time left at the rate of the episodes done since the start, each weighed
+        by its job's expected cost per episode; None until one is done. It firms up as
+        the grid goes."""
+        known = [cost for cost in self._episode_cost.values() if cost]
+        fallback = sum(known) / len(known) if known else 1.0
+        weight = {job: self._episode_cost.get(job) or fallback for job in self._totals}
+        done = sum((self._done_episodes[job] - self._first_done.get(job, 0)) * weight[job]
+                   for job in self._totals)
+        left = sum((self._totals[job] - self._done_episodes[job]) * weight[job]
+                   for job in self._totals)
         elapsed = time.monotonic() - self._start
         if done <= 0:
             return None

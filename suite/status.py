@@ -58,7 +58,7 @@ def job_statuses(
 ) -> list[JobStatus]:
     now = time.time() if now is None else now
     checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
-    rates = _Rates(store.runs(status="done"))
+    rates = WorkRates(store.runs(status="done"))
     statuses = []
     for item in resolved:
         row = store.find(item.key)
@@ -108,7 +108,7 @@ def worker_seconds(row: RunRow) -> float | None:
     return row.wall_seconds / int(members)
 
 
-class _Rates:
+class WorkRates:
     """Worker seconds per training episode of the done runs, by (task, algorithm, variant)
     and (task, algorithm); on a task with none, the algorithm's (and variant's) seconds
     per episode step cap on other tasks, times this task's cap (costs go with steps)."""
@@ -134,6 +134,10 @@ class _Rates:
     def _rate(self, group: tuple) -> float | None:
         total = self._totals.get(group)
         return None if total is None else total[0] / total[1]
+
+    def per_episode(self, item: ResolvedJob) -> float | None:
+        """Worker seconds a training episode of ``item`` is expected to take."""
+        return self.estimate(item, 1)
 
     def estimate(self, item: ResolvedJob, episodes_left: int) -> float | None:
         key = item.key
