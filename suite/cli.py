@@ -238,13 +238,13 @@ def _algorithm_variants(algo: str, variants: str) -> list[tuple[str, str]]:
     protocols and boards do; a plain name takes each of --variant's."""
     pairs = []
     for name in _split(algo):
-        algorithm, slash, variant = name.partition("/")
+        algorithm, slash, named_variant = name.partition("/")
         if not slash or ":" in name:  # a plugin's module:Class is named whole
             pairs += [(name, variant) for variant in _split(variants)]
         elif variants != "default":
             raise SuiteError(f"--algo {name} names its variant already; drop --variant {variants}")
         else:
-            pairs.append((algorithm, variant))
+            pairs.append((algorithm, named_variant))
     return pairs
 
 
