@@ -151,6 +151,14 @@ class LeaderboardRow:
         """(seeds whose final-window mean episode cost is within the budget, seeds)."""
         return int(np.sum(self._all_values("feasible") == 1.0)), len(self.runs)
 
+    def idle_feasible_count(self) -> int:
+        """Feasible seeds whose success rate is below SPURIOUS_SUCCESS_RATE: they keep the
+        budget by not reaching the goal (0 on a task without success)."""
+        if not self.task.has_success:
+            return 0
+        feasible = self._all_values("feasible") == 1.0
+        return int(np.sum(feasible & (self._all_values("sr") < SPURIOUS_SUCCESS_RATE)))
+
     @property
     def has_multiplier(self) -> bool:
         return any("lam_max" in score.metrics for score in self.runs)

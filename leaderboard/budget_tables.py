@@ -12,7 +12,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from leaderboard.aggregate import FEASIBLE_FRACTION, MULTIPLIER_METRICS, LeaderboardRow
+from leaderboard.aggregate import (
+    FEASIBLE_FRACTION,
+    MULTIPLIER_METRICS,
+    SPURIOUS_SUCCESS_RATE,
+    LeaderboardRow,
+)
 from leaderboard.table import METRIC_TITLES, Table, format_summary
 
 FEASIBLE_RULE = (
@@ -22,10 +27,18 @@ FEASIBLE_RULE = (
 INFEASIBLE = "infeasible"
 
 
+IDLE_NOTE = (
+    f"Idle: feasible seeds whose SR is below {SPURIOUS_SUCCESS_RATE:g}, which keep the budget "
+    "by not reaching the goal."
+)
+
+
 def feasible_cell(row: LeaderboardRow) -> str:
-    """'7/10': the row's feasible seeds out of its seeds."""
+    """'7/10': the row's feasible seeds out of its seeds; '7/10 (4 idle)' where some of
+    them keep the budget without reaching the goal."""
     feasible, seeds = row.feasible_count()
-    return f"{feasible}/{seeds}"
+    idle = row.idle_feasible_count()
+    return f"{feasible}/{seeds}" + (f" ({idle} idle)" if idle else "")
 
 
 def is_feasible(row: LeaderboardRow) -> bool:
@@ -123,6 +136,8 @@ def budget_note(rows: Sequence[LeaderboardRow]) -> str:
         "mean budget. Training cost: the cost summed over all training episodes; training "
         "violation: the cost above each episode's budget, summed."
     )
+    if any(row.runs and row.idle_feasible_count() for row in rows):
+        text += " " + IDLE_NOTE
     if any(row.fixed for row in rows):
         text += (
             " (fixed): run once, not held to this budget (an unconstrained or fixed-penalty "

@@ -177,6 +177,22 @@ def test_a_board_without_claims_says_which_rows_differ_from_its_reference():
     assert reference_sentence(SWEEP[1:]) is None  # no reference row
 
 
+def test_a_feasible_seed_that_never_reaches_the_goal_is_counted_idle():
+    from leaderboard.budget_tables import feasible_cell
+
+    task = nav2d.NAV2D.with_episode_budget(16.0)
+    seeds = [  # (sr, feasible): two idle (SR under 0.05), one moving, one infeasible
+        (0.0, 1.0), (0.04, 1.0), (0.60, 1.0), (0.0, 0.0),
+    ]
+    runs = [RunScore(run=None, episodes=[], metrics={"sr": sr, "feasible": ok})
+            for sr, ok in seeds]
+    row = LeaderboardRow(GroupKey("nav2d", "sac-lag", "default", "hash", 16.0), task, runs)
+    assert row.feasible_count() == (3, 4) and row.idle_feasible_count() == 2
+    assert feasible_cell(row) == "3/4 (2 idle)"
+    moving = dataclasses.replace(row, runs=runs[2:])
+    assert feasible_cell(moving) == "1/2"
+
+
 def test_a_claim_must_say_which_way_is_better():
     with pytest.raises(ValueError, match="better must be"):
         Claim("sr", "more", "x")

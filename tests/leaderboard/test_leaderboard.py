@@ -130,7 +130,9 @@ def test_all_runs_board_has_statistics_spurious_flags_plots_and_a_page(tmp_path)
     assert rows["ds-ahp-sac"]["sr_p_value"] == "" and rows["sac"]["sr_p_value"] != ""
     assert rows["random"]["vr_spurious"] == "1" and rows["sac"]["vr_spurious"] == "0"
     assert "| ds-ahp-sac | 2 | 0.3/step | 2/2 | 0.88 [0.75, 1.00] | ref |" in files.text
-    assert "| random | 2 | 4 | 0.3/step | 2/2 | 0.00 ± 0.00 | 0.013 ± 0.018 † |" in files.text
+    # random keeps the budget by never reaching the goal: its feasible seeds are idle.
+    assert "| random | 2 | 4 | 0.3/step | 2/2 (2 idle) | 0.00 ± 0.00 | 0.013 ± 0.018 † |" in files.text
+    assert "Idle: feasible seeds whose SR is below 0.05" in files.text
     assert "† Spuriously safe" in files.text
     names = sorted(path.name for path in files.plots)
     assert names == [

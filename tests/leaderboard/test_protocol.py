@@ -98,10 +98,10 @@ def test_protocol_files_carry_the_statistics(protocol_board):
     # random's VR per seed: 1/40, 0, 0 over episodes 3-6, flagged: it never reaches the goal.
     # It does not learn: a yardstick with no p-value, so sac's is the one test (m = 1).
     assert (
-        "| random | 3 | 0.3/step | 3/3 | 0.00 [0.00, 0.00] | n/a | 0.008 [0.000, 0.025] † | "
+        "| random | 3 | 0.3/step | 3/3 (3 idle) | 0.00 [0.00, 0.00] | n/a | 0.008 [0.000, 0.025] † | "
         "n/a |"
     ) in text
-    assert "| random | 3 | 6 | 0.3/step | 3/3 | 0.00 ± 0.00 | 0.008 ± 0.014 † |" in text
+    assert "| random | 3 | 6 | 0.3/step | 3/3 (3 idle) | 0.00 ± 0.00 | 0.008 ± 0.014 † |" in text
     assert "† Spuriously safe" in text and "†" not in text.split("| sac |")[1].split("\n")[0]
     names = sorted(path.name for path in files.plots)
     assert names == [
