@@ -70,15 +70,16 @@ figcaption { font-size: 0.8rem; color: #666; }
 """
 
 # Sorts a table by the column whose header is clicked; a second click reverses it. A cell
-# is read as the number it starts with ('0.85 ± 0.04' as 0.85, '7/10' as 0.7, '<0.001'
-# just below 0.001); a column with no such cell is sorted as text. Cells without a number
-# ('n/a', '—', 'never (0/5)', 'ref') go last either way; ties keep the table's order.
+# is read as the number it starts with ('0.85 ± 0.04' as 0.85, '7/10' and '7/10 (2 idle)'
+# as 0.7, '<0.001' just below 0.001); a column with no such cell is sorted as text. Cells
+# without a number ('n/a', '—', 'never (0/5)', 'ref') go last either way; ties keep the
+# table's order.
 # No '//' in it: the page test reads any as an external reference.
 SORT_SCRIPT = r"""
 (function () {
   "use strict";
   function sortKey(text) {
-    var fraction = /^(\d+)\/(\d+)$/.exec(text);
+    var fraction = /^(\d+)\/(\d+)(?:\s|$)/.exec(text);
     if (fraction) {
       return Number(fraction[2]) > 0 ? Number(fraction[1]) / Number(fraction[2]) : null;
     }

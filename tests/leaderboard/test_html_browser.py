@@ -184,6 +184,13 @@ def test_clicking_a_header_sorts_the_rows_and_shows_the_direction(browser, proto
     # Text columns sort as text.
     click_header(browser, table, "Algorithm")
     assert column(browser, table, 0) == ["ds-ahp-sac", "random", "sac"]
+    # A feasible count sorts as its fraction, its '(3 idle)' aside: random's '3/3 (3 idle)'
+    # ties ds-ahp-sac's '3/3' (the tie in table order) both ways; read as its leading 3,
+    # it would head the descending order.
+    feasible = click_header(browser, table, "Feasible")
+    assert column(browser, table, feasible) == ["0/2", "3/3", "3/3 (3 idle)"]
+    click_header(browser, table, "Feasible")
+    assert column(browser, table, 0) == ["ds-ahp-sac", "random", "sac"]
     # Cells without a number ('ref' on the reference row, 'n/a' on a planner) go last, in
     # their table order, whichever the direction.
     headline = "headline-nav2d"
