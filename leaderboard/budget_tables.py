@@ -136,7 +136,7 @@ def budget_note(rows: Sequence[LeaderboardRow]) -> str:
         "mean budget. Training cost: the cost summed over all training episodes; training "
         "violation: the cost above each episode's budget, summed."
     )
-    if any(row.runs and row.idle_feasible_count() for row in rows):
+    if any(row.idle_feasible_count() for row in rows):
         text += " " + IDLE_NOTE
     if any(row.fixed for row in rows):
         text += (

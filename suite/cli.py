@@ -391,7 +391,7 @@ def command_status(args: argparse.Namespace) -> int:
     from suite.checkpoints import default_checkpoint_dir
     from suite.registry import PROTOCOLS
     from suite.runner import resolve
-    from suite.status import STATES, job_statuses, render_statuses, run_state
+    from suite.status import STATES, WorkRates, job_statuses, render_statuses, run_state
     from suite.store import ResultsStore
 
     if not Path(args.db).exists():
@@ -406,9 +406,10 @@ def command_status(args: argparse.Namespace) -> int:
             return 0
         # Nothing named: every protocol that has runs here, in one line each.
         shown = False
+        rates = WorkRates(store.runs(status="done"))  # once for every protocol's line
         for protocol in PROTOCOLS:
             statuses = job_statuses([resolve(job) for job in protocol.jobs()], store,
-                                    checkpoint_dir)
+                                    checkpoint_dir, rates=rates)
             if any(status.state != "missing" for status in statuses):
                 print(render_statuses(statuses, f"protocol {protocol.id}").splitlines()[0])
                 shown = True

@@ -55,10 +55,13 @@ def job_statuses(
     store: ResultsStore,
     checkpoint_dir: str | None = None,
     now: float | None = None,
+    rates: WorkRates | None = None,
 ) -> list[JobStatus]:
+    """``rates``: the store's WorkRates, where a caller asks for several grids of one
+    store (read from the store when not given)."""
     now = time.time() if now is None else now
     checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
-    rates = WorkRates(store.runs(status="done"))
+    rates = WorkRates(store.runs(status="done")) if rates is None else rates
     statuses = []
     for item in resolved:
         row = store.find(item.key)
