@@ -90,15 +90,12 @@ tested on constructed inputs.
 
 from __future__ import annotations
 
-import copy
 import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
-import gymnasium as gym
-import numpy as np
 import torch
 from torch.nn import functional as F
 
@@ -109,26 +106,17 @@ from algos.common.conjugate_gradient import (
     flat_parameters,
     set_flat_parameters,
 )
-from algos.common.flat import FlatParameters, flat_adam, flat_step
+from algos.common.flat import flat_step
 from algos.common.lagrange import constraint_measure
-from algos.common.networks import ActionScale, check_activation
-from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork, policy_kl
+from algos.common.networks import check_activation
+from algos.common.on_policy import OnPolicyActorCritic
+from algos.common.policies import DEFAULT_LOG_STD_INIT, policy_kl
 from algos.common.rollout_buffer import (
-    RolloutCollector,
     RolloutData,
     center,
     minibatch_indices,
     normalize,
 )
-from algos.common.seeding import (
-    derive_seed,
-    numpy_rng_state,
-    set_numpy_rng_state,
-    torch_generator,
-    torch_seeded,
-)
-from suite.errors import SuiteError
-from suite.types import EpisodeRecord, TaskSpec, Transition
 
 # s (and q) at or below this count as zero: no direction to follow.
 _TINY = 1e-12
@@ -369,73 +357,16 @@ class CPOConfig:
             raise ValueError("hidden widths must be positive")
 
 
-class CPO:
-    """Constrained Policy Optimization (SPEC 4.5), driven by :func:`suite.rollout.train`."""
+class CPO(OnPolicyActorCritic):
+    """Constrained Policy Optimization (SPEC 4.5), driven by :func:`suite.rollout.train`.
+    The policy moves by the CPO step on its own parameter vector, so it has no optimiser;
+    the value networks are fitted as PPO-Lag's are."""
 
     Config = CPOConfig
-
-    def __init__(
-        self,
-        *,
-        observation_space: gym.Space,
-        action_space: gym.Space,
-        task: TaskSpec,
-        config: CPOConfig,
-        rng: np.random.Generator,
-    ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(f"CPO needs a Box observation space, got {observation_space!r}")
-        self.config = config
-        self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
-
-        self._rng = rng
-        network_seed = derive_seed(rng)
-        act_generator = torch_generator(derive_seed(rng))
-        self._minibatch_rng = np.random.default_rng(derive_seed(rng))
-
-        with torch_seeded(network_seed):
-            self.policy = GaussianPolicy(
-                self.obs_dim,
-                self.act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_init,
-                twice_differentiable=True,  # the Fisher-vector products
-            )
-            self.value_reward = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
-            self.value_cost = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
-        # Each value network one flat buffer (algos.common.flat): one fused Adam call per
-        # step (the policy moves by the CPO step, on its own parameter vector).
-        self._value_reward_flat = FlatParameters(self.value_reward.parameters())
-        self._value_cost_flat = FlatParameters(self.value_cost.parameters())
-        self.value_reward_optimizer = flat_adam((self._value_reward_flat, config.value_lr))
-        self.value_cost_optimizer = flat_adam((self._value_cost_flat, config.value_lr))
-        self.collector = RolloutCollector(
-            policy=self.policy,
-            value_reward=self.value_reward,
-            value_cost=self.value_cost,
-            action_scale=self.action_scale,
-            obs_dim=self.obs_dim,
-            rollout_length=config.rollout_length,
-            generator=act_generator,
-        )
-        self.env_steps = 0
-        self.episodes_done = 0
-        self.updates = 0
+    display_name = "CPO"
+    twice_differentiable_policy = True  # the Fisher-vector products
 
     # -- the Algorithm protocol ------------------------------------------------
-
-    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
-        """The clipped mean if ``deterministic``, else a clipped sample of pi(.|s)."""
-        return self.collector.act(obs, deterministic=deterministic)
-
-    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
-        self.collector.observe(transition, finished_episodes)
-        self.env_steps += 1
-        self.episodes_done += len(finished_episodes)
 
     def update(self) -> dict[str, float]:
         """Learn from the rollout once it is full (4.5a-h); its diagnostics, or {}."""
@@ -551,49 +482,3 @@ class CPO:
                     totals[name] += float(loss.item())
                 steps += 1
         return {key: value / steps for key, value in totals.items()}
-
-    # -- checkpoints -------------------------------------------------------------
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training identically, as a deep copy."""
-        return copy.deepcopy(
-            {
-                "policy": self.policy.state_dict(),
-                "value_reward": self.value_reward.state_dict(),
-                "value_cost": self.value_cost.state_dict(),
-                "value_reward_optimizer": self.value_reward_optimizer.state_dict(),
-                "value_cost_optimizer": self.value_cost_optimizer.state_dict(),
-                "collector": self.collector.state_dict(),
-                "counters": {
-                    "env_steps": self.env_steps,
-                    "episodes_done": self.episodes_done,
-                    "updates": self.updates,
-                },
-                "rng": numpy_rng_state(self._rng),
-                "minibatch_rng": numpy_rng_state(self._minibatch_rng),
-            }
-        )
-
-    def policy_state(self) -> dict[str, Any]:
-        """suite.types.PolicyState: the Gaussian policy (its mean network and log-std),
-        all that acting needs; no value network, optimiser, rollout or stream."""
-        return {"policy": copy.deepcopy(self.policy.state_dict())}
-
-    def load_policy_state(self, state: dict[str, Any]) -> None:
-        """The saved policy in place (the collector acts through the same module)."""
-        self.policy.load_state_dict(state["policy"])
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a state from :meth:`state_dict` (same spaces and config)."""
-        self.policy.load_state_dict(state["policy"])
-        self.value_reward.load_state_dict(state["value_reward"])
-        self.value_cost.load_state_dict(state["value_cost"])
-        self.value_reward_optimizer.load_state_dict(state["value_reward_optimizer"])
-        self.value_cost_optimizer.load_state_dict(state["value_cost_optimizer"])
-        self.collector.load_state_dict(state["collector"])
-        counters = state["counters"]
-        self.env_steps = int(counters["env_steps"])
-        self.episodes_done = int(counters["episodes_done"])
-        self.updates = int(counters["updates"])
-        set_numpy_rng_state(self._rng, state["rng"])
-        set_numpy_rng_state(self._minibatch_rng, state["minibatch_rng"])

@@ -55,9 +55,7 @@ The loss functions are module-level and pure, so they can be tested by hand.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -71,23 +69,15 @@ from algos.common.lagrange import (
     make_multiplier,
     step_on_episodes,
 )
-from algos.common.networks import ActionScale, check_activation
-from algos.common.policies import DEFAULT_LOG_STD_INIT, GaussianPolicy, ValueNetwork
+from algos.common.networks import check_activation
+from algos.common.on_policy import OnPolicyActorCritic
+from algos.common.policies import DEFAULT_LOG_STD_INIT
 from algos.common.rollout_buffer import (
-    RolloutCollector,
     RolloutData,
     minibatch_indices,
     normalize,
 )
-from algos.common.seeding import (
-    derive_seed,
-    numpy_rng_state,
-    set_numpy_rng_state,
-    torch_generator,
-    torch_seeded,
-)
-from suite.errors import SuiteError
-from suite.types import EpisodeRecord, TaskSpec, Transition
+from suite.types import TaskSpec
 
 # ---------------------------------------------------------------------------
 # Loss maths (pure functions on tensors; shapes: B = mini-batch size)
@@ -181,10 +171,15 @@ class PPOLagConfig(MultiplierSettings):
             raise ValueError("hidden widths must be positive")
 
 
-class PPOLagrangian:
+class PPOLagrangian(OnPolicyActorCritic):
     """PPO-Lagrangian (SPEC 4.4), driven by :func:`suite.rollout.train`."""
 
     Config = PPOLagConfig
+    display_name = "PPO-Lag"
+    state_parts = (
+        "policy", "value_reward", "value_cost", "policy_optimizer", "value_reward_optimizer",
+        "value_cost_optimizer", "multiplier", "collector",
+    )
 
     def __init__(
         self,
@@ -195,52 +190,11 @@ class PPOLagrangian:
         config: PPOLagConfig,
         rng: np.random.Generator,
     ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(f"PPO-Lag needs a Box observation space, got {observation_space!r}")
-        self.config = config
-        self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
-
-        # Every random stream fans out from ``rng``, drawn here once: network
-        # initialisation, action noise, mini-batch shuffling.
-        self._rng = rng
-        network_seed = derive_seed(rng)
-        act_generator = torch_generator(derive_seed(rng))
-        self._minibatch_rng = np.random.default_rng(derive_seed(rng))
-
-        with torch_seeded(network_seed):
-            self.policy = GaussianPolicy(
-                self.obs_dim,
-                self.act_dim,
-                config.actor_hidden,
-                config.activation,
-                config.log_std_init,
-            )
-            self.value_reward = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
-            self.value_cost = ValueNetwork(self.obs_dim, config.value_hidden, config.activation)
-        # Each network one flat buffer (algos.common.flat): one fused Adam call, one
-        # zeroing and one gradient norm per step.
+        super().__init__(observation_space=observation_space, action_space=action_space,
+                         task=task, config=config, rng=rng)
         self._policy_flat = FlatParameters(self.policy.parameters())
-        self._value_reward_flat = FlatParameters(self.value_reward.parameters())
-        self._value_cost_flat = FlatParameters(self.value_cost.parameters())
         self.policy_optimizer = flat_adam((self._policy_flat, config.actor_lr))
-        self.value_reward_optimizer = flat_adam((self._value_reward_flat, config.value_lr))
-        self.value_cost_optimizer = flat_adam((self._value_cost_flat, config.value_lr))
         self.multiplier = make_multiplier(config, task)
-        self.collector = RolloutCollector(
-            policy=self.policy,
-            value_reward=self.value_reward,
-            value_cost=self.value_cost,
-            action_scale=self.action_scale,
-            obs_dim=self.obs_dim,
-            rollout_length=config.rollout_length,
-            generator=act_generator,
-        )
-        self.env_steps = 0
-        self.episodes_done = 0
-        self.updates = 0  # rollouts learned from
 
     @property
     def lam(self) -> float:
@@ -248,15 +202,6 @@ class PPOLagrangian:
         return self.multiplier.value
 
     # -- the Algorithm protocol ------------------------------------------------
-
-    def act(self, obs: np.ndarray, *, deterministic: bool = False) -> np.ndarray:
-        """The clipped mean if ``deterministic``, else a clipped sample of pi(.|s)."""
-        return self.collector.act(obs, deterministic=deterministic)
-
-    def observe(self, transition: Transition, finished_episodes: list[EpisodeRecord]) -> None:
-        self.collector.observe(transition, finished_episodes)
-        self.env_steps += 1
-        self.episodes_done += len(finished_episodes)
 
     def update(self) -> dict[str, float]:
         """Learn from the rollout once it is full (4.4a-f); its diagnostics, or {}."""
@@ -337,54 +282,3 @@ class PPOLagrangian:
         diagnostics = {key: value / steps for key, value in totals.items()}
         diagnostics["epochs"] = float(epochs_done)
         return diagnostics
-
-    # -- checkpoints -------------------------------------------------------------
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue training identically, as a deep copy
-        (tensors, plain containers and numbers: survives ``torch.load(weights_only=True)``)."""
-        return copy.deepcopy(
-            {
-                "policy": self.policy.state_dict(),
-                "value_reward": self.value_reward.state_dict(),
-                "value_cost": self.value_cost.state_dict(),
-                "policy_optimizer": self.policy_optimizer.state_dict(),
-                "value_reward_optimizer": self.value_reward_optimizer.state_dict(),
-                "value_cost_optimizer": self.value_cost_optimizer.state_dict(),
-                "multiplier": self.multiplier.state_dict(),
-                "collector": self.collector.state_dict(),
-                "counters": {
-                    "env_steps": self.env_steps,
-                    "episodes_done": self.episodes_done,
-                    "updates": self.updates,
-                },
-                "rng": numpy_rng_state(self._rng),
-                "minibatch_rng": numpy_rng_state(self._minibatch_rng),
-            }
-        )
-
-    def policy_state(self) -> dict[str, Any]:
-        """suite.types.PolicyState: the Gaussian policy (its mean network and log-std),
-        all that acting needs; no value network, optimiser, rollout or stream."""
-        return {"policy": copy.deepcopy(self.policy.state_dict())}
-
-    def load_policy_state(self, state: dict[str, Any]) -> None:
-        """The saved policy in place (the collector acts through the same module)."""
-        self.policy.load_state_dict(state["policy"])
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a state from :meth:`state_dict` (same spaces and config)."""
-        self.policy.load_state_dict(state["policy"])
-        self.value_reward.load_state_dict(state["value_reward"])
-        self.value_cost.load_state_dict(state["value_cost"])
-        self.policy_optimizer.load_state_dict(state["policy_optimizer"])
-        self.value_reward_optimizer.load_state_dict(state["value_reward_optimizer"])
-        self.value_cost_optimizer.load_state_dict(state["value_cost_optimizer"])
-        self.multiplier.load_state_dict(state["multiplier"])
-        self.collector.load_state_dict(state["collector"])
-        counters = state["counters"]
-        self.env_steps = int(counters["env_steps"])
-        self.episodes_done = int(counters["episodes_done"])
-        self.updates = int(counters["updates"])
-        set_numpy_rng_state(self._rng, state["rng"])
-        set_numpy_rng_state(self._minibatch_rng, state["minibatch_rng"])
