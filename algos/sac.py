@@ -33,8 +33,8 @@ import numpy as np
 import torch
 
 from algos.common.buffers import ReplayBuffer
-from algos.common.members import LockstepMembers, Member, StackedBatch
-from algos.common.networks import ActionScale, frozen_parameters
+from algos.common.members import LockstepMembers, Member, StackedBatch, member_rngs
+from algos.common.networks import frozen_parameters, space_sizes
 from algos.common.sac_family import (
     MemberBatch,
     SACConfig,
@@ -43,7 +43,6 @@ from algos.common.sac_family import (
     soft_critic_target,
     twin_critic_loss,
 )
-from suite.errors import SuiteError
 from suite.types import TaskSpec
 
 __all__ = ["SAC", "SACConfig", "SACLearner"]
@@ -148,16 +147,11 @@ class SAC(LockstepMembers):
         config: SACConfig,
         rngs: Sequence[np.random.Generator],
     ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(f"SAC needs a Box observation space, got {observation_space!r}")
-        rngs = list(rngs)
-        if not rngs:
-            raise SuiteError("SAC needs at least one member (one rng per member)")
+        self.action_scale, self.obs_dim, self.act_dim = space_sizes(
+            "SAC", observation_space, action_space)
+        rngs = member_rngs("SAC", rngs)
         self.config = config
         self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
         self.learner, streams = SACLearner.from_rngs(
             obs_dim=self.obs_dim, act_dim=self.act_dim, config=config, rngs=rngs
         )

@@ -96,12 +96,10 @@ from algos.common.members import (
     LockstepMembers,
     Member,
     StackedBatch,
+    member_rngs,
     multiplier_report,
 )
-from algos.common.networks import (
-    ActionScale,
-    frozen_parameters,
-)
+from algos.common.networks import frozen_parameters, space_sizes
 from algos.common.sac_family import (
     TWIN_AGGREGATIONS,
     MemberBatch,
@@ -456,22 +454,15 @@ class SACLagrangian(LockstepMembers):
         config: SACLagrangianConfig,
         rngs: Sequence[np.random.Generator],
     ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(
-                f"SAC-Lagrangian needs a Box observation space, got {observation_space!r}"
-            )
         if not isinstance(config, SACLagrangianConfig):
             raise SuiteError(
                 f"SAC-Lagrangian needs a SACLagrangianConfig, got {type(config).__name__}"
             )
-        rngs = list(rngs)
-        if not rngs:
-            raise SuiteError("a seed batch needs at least one member (one rng per member)")
+        self.action_scale, self.obs_dim, self.act_dim = space_sizes(
+            "SAC-Lagrangian", observation_space, action_space)
+        rngs = member_rngs("SAC-Lagrangian", rngs)
         self.config = config
         self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
         self.learner, streams = SACLagrangianLearner.from_rngs(
             obs_dim=self.obs_dim, act_dim=self.act_dim, config=config, rngs=rngs
         )

@@ -38,6 +38,14 @@ COUNTERS = ("env_steps", "episodes_done", "gradient_updates", "pending_updates")
 RECENT_EPISODES = 20
 
 
+def member_rngs(algorithm: str, rngs: Sequence[np.random.Generator]) -> list[np.random.Generator]:
+    """A seed batch's generators, one per member, as a list; at least one."""
+    rngs = list(rngs)
+    if not rngs:
+        raise SuiteError(f"{algorithm} needs at least one member (one rng per member)")
+    return rngs
+
+
 @dataclass
 class Member:
     """What one member holds besides its slice of the networks."""

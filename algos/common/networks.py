@@ -24,7 +24,7 @@ import itertools
 import math
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -381,6 +381,24 @@ class ActionScale:
         if self.is_unit:
             return transition
         return dataclasses.replace(transition, action=self.to_unit(transition.action))
+
+
+class SpaceSizes(NamedTuple):
+    """What a learner reads off its spaces."""
+
+    action_scale: ActionScale
+    obs_dim: int
+    act_dim: int
+
+
+def space_sizes(algorithm: str, observation_space: gym.Space,
+                action_space: gym.Space) -> SpaceSizes:
+    """The action scale and the flat observation and action sizes of a Box observation
+    space and a 1-D Box action space; a SuiteError naming ``algorithm`` otherwise."""
+    if not isinstance(observation_space, gym.spaces.Box):
+        raise SuiteError(f"{algorithm} needs a Box observation space, got {observation_space!r}")
+    action_scale = ActionScale.from_space(action_space)
+    return SpaceSizes(action_scale, int(np.prod(observation_space.shape)), action_scale.act_dim)
 
 
 def gradient_steps_due(env_steps: int, config: Any) -> int:

@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from algos.common.flat import FlatParameters, flat_adam
-from algos.common.networks import ActionScale
+from algos.common.networks import space_sizes
 from algos.common.policies import GaussianPolicy, ValueNetwork
 from algos.common.rollout_buffer import RolloutCollector
 from algos.common.seeding import (
@@ -28,7 +28,6 @@ from algos.common.seeding import (
     torch_generator,
     torch_seeded,
 )
-from suite.errors import SuiteError
 from suite.types import EpisodeRecord, TaskSpec, Transition
 
 
@@ -61,15 +60,10 @@ class OnPolicyActorCritic:
         config: Any,
         rng: np.random.Generator,
     ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(
-                f"{self.display_name} needs a Box observation space, got {observation_space!r}"
-            )
         self.config = config
         self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
+        self.action_scale, self.obs_dim, self.act_dim = space_sizes(
+            self.display_name, observation_space, action_space)
 
         # Every random stream fans out from ``rng``, drawn here once and in this order
         # (a run's numbers depend on it): network initialisation, action noise,

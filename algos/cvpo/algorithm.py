@@ -16,12 +16,11 @@ import numpy as np
 import torch
 
 from algos.common.buffers import ReplayBuffer
-from algos.common.members import LockstepMembers, Member, StackedBatch
-from algos.common.networks import ActionScale
+from algos.common.members import LockstepMembers, Member, StackedBatch, member_rngs
+from algos.common.networks import space_sizes
 from algos.cvpo.config import CVPOConfig, q_cost_limit_for
 from algos.cvpo.learner import CVPO_DIAGNOSTICS, CVPOLearner
 from algos.cvpo.policy import CholeskyActorPolicy, sample_actions
-from suite.errors import SuiteError
 from suite.types import TaskSpec
 
 
@@ -52,16 +51,11 @@ class CVPO(LockstepMembers):
         config: CVPOConfig,
         rngs: Sequence[np.random.Generator],
     ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(f"CVPO needs a Box observation space, got {observation_space!r}")
-        rngs = list(rngs)
-        if not rngs:
-            raise SuiteError("CVPO needs at least one member rng")
+        self.action_scale, self.obs_dim, self.act_dim = space_sizes(
+            "CVPO", observation_space, action_space)
+        rngs = member_rngs("CVPO", rngs)
         self.config = config
         self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
         self.q_cost_limit = q_cost_limit_for(config, task)
         self.learner, streams = CVPOLearner.from_rngs(
             obs_dim=self.obs_dim,

@@ -35,8 +35,8 @@ import torch
 
 from algos.common.ahp import ahp_weights
 from algos.common.lagrange import make_multiplier
-from algos.common.members import LockstepMembers, Member, multiplier_report
-from algos.common.networks import ActionScale
+from algos.common.members import LockstepMembers, Member, member_rngs, multiplier_report
+from algos.common.networks import space_sizes
 from algos.common.sac_family import MemberBatch, member_streams
 from algos.common.schedules import curriculum_lambda
 from algos.common.schedules import progress as training_progress
@@ -113,11 +113,9 @@ class DSAHPSAC(LockstepMembers):
         config: DSAHPSACConfig,
         rngs: Sequence[np.random.Generator],
     ) -> None:
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise SuiteError(f"DS-AHP-SAC needs a Box observation space, got {observation_space!r}")
-        rngs = list(rngs)
-        if not rngs:
-            raise SuiteError("DS-AHP-SAC needs at least one member (one rng per member)")
+        self.action_scale, self.obs_dim, self.act_dim = space_sizes(
+            "DS-AHP-SAC", observation_space, action_space)
+        rngs = member_rngs("DS-AHP-SAC", rngs)
         # All active members are due the same gradient steps and the ensemble's Adam has
         # one step count, so every member must hold a batch from the same step on.
         if config.tier_capacity < config.batch_size:
@@ -129,9 +127,6 @@ class DSAHPSAC(LockstepMembers):
             )
         self.config = config
         self.task = task
-        self.action_scale = ActionScale.from_space(action_space)
-        self.obs_dim = int(np.prod(observation_space.shape))
-        self.act_dim = self.action_scale.act_dim
         self.ahp = ahp_weights(config.comparison_matrix, method=config.ahp_method)  # u1, CR
 
         streams = [member_streams(rng) for rng in rngs]
