@@ -292,6 +292,7 @@ def command_run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     from suite.checkpoints import default_checkpoint_dir
     from suite.driver import run_jobs
+    from suite.executors import default_workers
     from suite.policies import default_policy_dir
     from suite.progress import RunProgress, format_duration
     from suite.runner import RunOptions, code_version, resolve
@@ -312,7 +313,8 @@ def command_run(args: argparse.Namespace) -> int:
                 print(f"  missing     {item.job.label}")
             return 0
         with ResultsStore.open(args.db) as store:
-            print(render_statuses(job_statuses(resolved, store, checkpoint_dir), title))
+            print(render_statuses(job_statuses(resolved, store, checkpoint_dir), title,
+                                  workers=args.workers or default_workers()))
         return 0
     version = code_version()
     options = RunOptions(
@@ -389,6 +391,7 @@ def make_executor(args: argparse.Namespace, options):
 
 def command_status(args: argparse.Namespace) -> int:
     from suite.checkpoints import default_checkpoint_dir
+    from suite.executors import default_workers
     from suite.registry import PROTOCOLS
     from suite.runner import resolve
     from suite.status import STATES, WorkRates, job_statuses, render_statuses, run_state
@@ -398,11 +401,12 @@ def command_status(args: argparse.Namespace) -> int:
         raise SuiteError(f"no results database at {args.db!r}; run `suite run` first or pass --db")
     title, jobs = selected_jobs(args)
     checkpoint_dir = str(default_checkpoint_dir(args.db))
+    workers = default_workers()  # what `suite run` uses by default: its wall time left
     with ResultsStore.open(args.db) as store:
         if jobs:
             _check_algorithms_known(jobs, store)
             print(render_statuses(job_statuses([resolve(job) for job in jobs], store,
-                                               checkpoint_dir), title))
+                                               checkpoint_dir), title, workers=workers))
             return 0
         # Nothing named: every protocol that has runs here, in one line each.
         shown = False
@@ -411,7 +415,8 @@ def command_status(args: argparse.Namespace) -> int:
             statuses = job_statuses([resolve(job) for job in protocol.jobs()], store,
                                     checkpoint_dir, rates=rates)
             if any(status.state != "missing" for status in statuses):
-                print(render_statuses(statuses, f"protocol {protocol.id}").splitlines()[0])
+                print(render_statuses(statuses, f"protocol {protocol.id}",
+                                      workers=workers).splitlines()[0])
                 shown = True
         runs = store.runs(status=None)
         counts = Counter(run_state(run) for run in runs)

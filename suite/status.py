@@ -172,8 +172,10 @@ def _last_line(text: str) -> str:
     return lines[-1].strip() if lines else text
 
 
-def render_statuses(statuses: list[JobStatus], title: str) -> str:
-    """A summary line, then one line per job that is not done."""
+def render_statuses(statuses: list[JobStatus], title: str, *, workers: int = 1) -> str:
+    """A summary line, then one line per job that is not done. With ``workers`` > 1 the
+    time left is also given as wall time on that many workers (at best: it assumes they
+    stay busy to the end)."""
     counts = Counter(status.state for status in statuses)
     timed = [status.worker_seconds for status in statuses if status.worker_seconds is not None]
     took = {"done": f" ({format_duration(sum(timed))} of worker time)"} if timed else {}
@@ -185,6 +187,8 @@ def render_statuses(statuses: list[JobStatus], title: str) -> str:
         estimate = sum(status.estimate_seconds or 0.0 for status in left)
         summary += (f"; about {format_duration(estimate)} of worker time left at the done "
                     "runs' rates" + (f" ({unknown} job(s) with none to go by)" if unknown else ""))
+        if workers > 1:
+            summary += f", at best {format_duration(estimate / workers)} on {workers} workers"
     lines = [f"{title}: {len(statuses)} job(s): {summary or 'none'}"]
     for status in statuses:
         if status.state == "done":

@@ -69,6 +69,10 @@ def test_the_worker_time_left_goes_by_the_done_runs_rates(tmp_path):
         "jobs: 5 job(s): 2 done (0:16 of worker time), 3 missing; about 0:35 of worker time "
         "left at the done runs' rates (1 job(s) with none to go by)"
     )
+    # On 5 workers that stay busy, a fifth of the wall time (about 35 s of worker time).
+    assert render_statuses(statuses, "jobs", workers=5).splitlines()[0].endswith(
+        "(1 job(s) with none to go by), at best 0:07 on 5 workers"
+    )
 
 
 def test_a_run_whose_driver_process_is_gone_is_interrupted(tmp_path):
