@@ -446,13 +446,7 @@ class BatchedSquashedGaussianActor(nn.Module):
             for actor in actors
         ):
             raise SuiteError("from_actors needs actors with one log-std clamp")
-        hidden = (
-            ()
-            if isinstance(first.trunk, nn.Identity)
-            else tuple(m.out_features for m in first.trunk if isinstance(m, nn.Linear))
-        )
-        activation = activation_name(first.trunk) if hidden else "relu"
-        obs_dim = first.trunk[0].in_features if hidden else first.mean_head.in_features
+        hidden, obs_dim, activation = trunk_layout(first.trunk, first.mean_head)
         ensemble = cls(
             len(actors),
             obs_dim,
@@ -462,16 +456,7 @@ class BatchedSquashedGaussianActor(nn.Module):
             first.log_std_min,
             first.log_std_max,
         )
-        with torch.no_grad():
-            if ensemble.trunk is not None:
-                trunk = BatchedMLP.from_sequentials(
-                    [actor.trunk for actor in actors], activation, activation
-                )
-                ensemble.trunk.load_state_dict(trunk.state_dict())
-            means = BatchedLinear.from_linears([actor.mean_head for actor in actors])
-            log_stds = BatchedLinear.from_linears([actor.log_std_head for actor in actors])
-            ensemble.head.weight.copy_(torch.cat([means.weight, log_stds.weight], dim=-1))
-            ensemble.head.bias.copy_(torch.cat([means.bias, log_stds.bias], dim=-1))
+        stack_two_head_actors(ensemble, actors, "log_std_head")
         return ensemble
 
     @leaves_global_rng
@@ -485,15 +470,7 @@ class BatchedSquashedGaussianActor(nn.Module):
             self.log_std_min,
             self.log_std_max,
         )
-        with torch.no_grad():
-            if self.trunk is not None:
-                actor.trunk.load_state_dict(self.trunk.member_sequential(member).state_dict())
-            weight = self.head.weight[member]  # (features, 2 act_dim)
-            bias = self.head.bias[member, 0]  # (2 act_dim,)
-            actor.mean_head.weight.copy_(weight[:, : self.act_dim].t())
-            actor.mean_head.bias.copy_(bias[: self.act_dim])
-            actor.log_std_head.weight.copy_(weight[:, self.act_dim :].t())
-            actor.log_std_head.bias.copy_(bias[self.act_dim :])
+        copy_member_of_two_head_actors(self, member, actor, "log_std_head")
         return actor
 
 
@@ -504,6 +481,51 @@ def activation_name(network: nn.Sequential) -> str:
             if type(module) is module_type:
                 return name
     raise SuiteError("cannot tell the activation of a network without a named one")
+
+# Actors of two heads on a trunk (the squashed Gaussian's mean and log-std; CVPO's mean
+# and Cholesky factor), stacked as a batched trunk and one head whose outputs are the
+# first head's then the second's: what from_actors and member_actor copy, exactly.
+
+
+def trunk_layout(trunk: nn.Module, first_head: nn.Linear) -> tuple[tuple[int, ...], int, str]:
+    """(hidden sizes, obs_dim, activation) of an unbatched actor's trunk; an
+    ``nn.Identity`` trunk has no hidden layer (the head reads the observation)."""
+    linears = [] if isinstance(trunk, nn.Identity) else [
+        module for module in trunk if isinstance(module, nn.Linear)]
+    hidden = tuple(linear.out_features for linear in linears)
+    obs_dim = linears[0].in_features if linears else first_head.in_features
+    return hidden, obs_dim, activation_name(trunk) if linears else "relu"
+
+
+def stack_two_head_actors(ensemble: nn.Module, actors: Sequence[nn.Module],
+                          second_head: str) -> None:
+    """Copy ``actors`` (member k = ``actors[k]``) into ``ensemble``'s trunk and fused head."""
+    with torch.no_grad():
+        if ensemble.trunk is not None:
+            trunk = BatchedMLP.from_sequentials(
+                [actor.trunk for actor in actors], ensemble.activation, ensemble.activation
+            )
+            ensemble.trunk.load_state_dict(trunk.state_dict())
+        means = BatchedLinear.from_linears([actor.mean_head for actor in actors])
+        seconds = BatchedLinear.from_linears([getattr(actor, second_head) for actor in actors])
+        ensemble.head.weight.copy_(torch.cat([means.weight, seconds.weight], dim=-1))
+        ensemble.head.bias.copy_(torch.cat([means.bias, seconds.bias], dim=-1))
+
+
+def copy_member_of_two_head_actors(ensemble: nn.Module, member: int, actor: nn.Module,
+                                   second_head: str) -> None:
+    """Copy ``ensemble``'s member ``member`` into the unbatched ``actor``."""
+    act_dim = ensemble.act_dim
+    with torch.no_grad():
+        if ensemble.trunk is not None:
+            actor.trunk.load_state_dict(ensemble.trunk.member_sequential(member).state_dict())
+        weight = ensemble.head.weight[member]  # (features, act_dim + the second head's)
+        bias = ensemble.head.bias[member, 0]
+        actor.mean_head.weight.copy_(weight[:, :act_dim].t())
+        actor.mean_head.bias.copy_(bias[:act_dim])
+        getattr(actor, second_head).weight.copy_(weight[:, act_dim:].t())
+        getattr(actor, second_head).bias.copy_(bias[act_dim:])
+
 
 
 # ---------------------------------------------------------------------------

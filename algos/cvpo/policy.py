@@ -18,7 +18,14 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from algos.common.ensemble import BatchedLinear, BatchedMLP, activation_name, leaves_global_rng
+from algos.common.ensemble import (
+    BatchedLinear,
+    BatchedMLP,
+    copy_member_of_two_head_actors,
+    leaves_global_rng,
+    stack_two_head_actors,
+    trunk_layout,
+)
 from algos.common.networks import Activation, Linear, mlp
 from algos.common.products import batched_affine
 from algos.common.sac_family import DeterministicActorPolicy
@@ -156,27 +163,11 @@ class BatchedCholeskyGaussianActor(nn.Module):
         if not actors:
             raise SuiteError("from_actors needs at least one actor")
         first = actors[0]
-        linears = (
-            []
-            if isinstance(first.trunk, nn.Identity)
-            else [module for module in first.trunk if isinstance(module, nn.Linear)]
-        )
-        hidden = tuple(linear.out_features for linear in linears)
-        obs_dim = linears[0].in_features if linears else first.mean_head.in_features
-        activation = activation_name(first.trunk) if linears else "relu"
+        hidden, obs_dim, activation = trunk_layout(first.trunk, first.mean_head)
         if any(actor.min_std != first.min_std for actor in actors):
             raise SuiteError("from_actors needs actors with one min_std")
         ensemble = cls(len(actors), obs_dim, first.act_dim, hidden, activation, first.min_std)
-        with torch.no_grad():
-            if ensemble.trunk is not None:
-                trunk = BatchedMLP.from_sequentials(
-                    [actor.trunk for actor in actors], activation, activation
-                )
-                ensemble.trunk.load_state_dict(trunk.state_dict())
-            means = BatchedLinear.from_linears([actor.mean_head for actor in actors])
-            choleskys = BatchedLinear.from_linears([actor.cholesky_head for actor in actors])
-            ensemble.head.weight.copy_(torch.cat([means.weight, choleskys.weight], dim=-1))
-            ensemble.head.bias.copy_(torch.cat([means.bias, choleskys.bias], dim=-1))
+        stack_two_head_actors(ensemble, actors, "cholesky_head")
         return ensemble
 
     @leaves_global_rng
@@ -185,15 +176,7 @@ class BatchedCholeskyGaussianActor(nn.Module):
         actor = CholeskyGaussianActor(
             self.obs_dim, self.act_dim, self.hidden, self.activation, self.min_std
         )
-        with torch.no_grad():
-            if self.trunk is not None:
-                actor.trunk.load_state_dict(self.trunk.member_sequential(member).state_dict())
-            weight = self.head.weight[member]  # (features, A + A (A + 1) / 2)
-            bias = self.head.bias[member, 0]
-            actor.mean_head.weight.copy_(weight[:, : self.act_dim].t())
-            actor.mean_head.bias.copy_(bias[: self.act_dim])
-            actor.cholesky_head.weight.copy_(weight[:, self.act_dim :].t())
-            actor.cholesky_head.bias.copy_(bias[self.act_dim :])
+        copy_member_of_two_head_actors(self, member, actor, "cholesky_head")
         return actor
 
 
