@@ -56,7 +56,6 @@ def run_jobs(
     summary = RunSummary()
     pending: dict[Job, tuple[ResolvedJob, int]] = {}
     version = code_version() if version is None else version
-    costs = store.seconds_per_episode()
     checkpoints = CheckpointDir(checkpoint_dir) if checkpoint_dir else None
     unsaved: set[str] = set()  # algorithms whose runs keep no policy (said once each)
     for item in resolved:
@@ -77,7 +76,7 @@ def run_jobs(
         progress.message(
             f"{len(summary.skipped)} run(s) already in {store.path} are done; not running them again"
         )
-    rates = WorkRates(store.runs(status="done"))
+    rates = WorkRates(store.runs(status="done"))  # the ETA's and the unit order's costs
     for item, _ in pending.values():
         progress.add(item.job, item.task.episodes, has_success=item.task.has_success,
                      seconds_per_episode=rates.per_episode(item))
@@ -100,7 +99,7 @@ def run_jobs(
         max_members=seed_batch,
         workers=getattr(executor, "workers", 1),
         checkpoints=_checkpointing(executor),
-        known_cost=lambda task, algorithm: costs.get((task, algorithm)),
+        known_cost=rates.per_episode,
         saved_batch=(lambda item: checkpoints.batch_of(item.key)) if checkpoints else None,
     ) if pending else ([], [])
     for note in notes:

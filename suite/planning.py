@@ -13,10 +13,11 @@ it resumes.
 
 Units are ordered longest first (the classic longest-processing-time rule,
 which keeps the last core from finishing long after the others): a unit's
-cost is estimated from the wall time of finished runs of its algorithm on
-its task in the store (else from the registry's ``relative_cost`` hint),
-scaled by its budget and by K^0.5 for a batch of K (measured: 5 seeds take
-about 2x one).
+cost is its members' worker time, from the store's finished runs
+(:class:`suite.status.WorkRates`: of the algorithm on its task, else on the
+other tasks scaled by the episode step caps) times its budget; where the
+store knows the algorithm nowhere, from the registry's ``relative_cost``
+hint, scaled by K^0.5 for a batch of K (measured: 5 seeds take about 2x one).
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ from suite.executors import SeedBatch, Unit, unit_jobs
 from suite.registry import ALGORITHMS
 from suite.runner import Job, ResolvedJob
 
-# (task id, algorithm id) -> wall seconds per training episode of its finished
-# runs, or None where nothing is known
-CostLookup = Callable[[str, str], float | None]
+# A job -> the worker seconds one of its training episodes is expected to take (in a
+# seed batch, a member's share of the batch's wall time), or None where nothing is known
+CostLookup = Callable[[ResolvedJob], float | None]
 
 
 def batch_key(job: Job) -> tuple:
@@ -116,12 +117,14 @@ def plan_units(
 
 
 def _cost(item: ResolvedJob, members: int, known_cost: CostLookup | None) -> float:
-    """Relative cost of a unit: seconds where the store knows the algorithm on the task,
-    else the registry's hint (relative to SAC) times a millisecond per episode, so
-    units the store knows go first, and among the others the heavy algorithms."""
-    per_episode = known_cost(item.job.task, item.job.algorithm) if known_cost else None
-    if per_episode is None:
-        per_episode = 1e-3 * ALGORITHMS.get(item.job.algorithm).relative_cost
+    """Relative cost of a unit: its members' worker seconds where the store knows the
+    algorithm, else the registry's hint (relative to SAC) times a millisecond per
+    episode, so units the store can estimate go first, and among the others the heavy
+    algorithms."""
+    per_episode = known_cost(item) if known_cost else None
+    if per_episode is not None:
+        return per_episode * item.task.episodes * members
+    per_episode = 1e-3 * ALGORITHMS.get(item.job.algorithm).relative_cost
     return per_episode * item.task.episodes * math.sqrt(members)
 
 

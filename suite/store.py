@@ -369,15 +369,6 @@ class ResultsStore:
         query += " ORDER BY task, algorithm, variant, config_hash, seed"
         return [self._run_row(row) for row in self._connection.execute(query, params)]
 
-    def seconds_per_episode(self) -> dict[tuple[str, str], float]:
-        """(task, algorithm) -> wall seconds per training episode over its finished runs
-        (for ordering a grid's work; a seed batch's members each report the batch's time)."""
-        rows = self._connection.execute(
-            "SELECT task, algorithm, SUM(wall_seconds) / SUM(episodes_budget) FROM runs"
-            " WHERE status='done' AND wall_seconds IS NOT NULL GROUP BY task, algorithm"
-        )
-        return {(task, algorithm): float(value) for task, algorithm, value in rows if value}
-
     def episodes(self, run_id: int) -> list[EpisodeRecord]:
         rows = self._connection.execute(
             f"SELECT {', '.join(EPISODE_COLUMNS)} FROM episodes WHERE run_id=? ORDER BY episode",

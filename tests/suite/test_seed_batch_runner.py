@@ -104,7 +104,8 @@ def test_batches_split_until_every_worker_has_a_unit():
 def test_units_run_longest_first_by_what_the_store_knows():
     jobs = _jobs((0, 1)) + _jobs((0,), algorithm="ppo-lag") + _jobs((0,), algorithm="cpo")
     costs = {("random-length-test", "cpo"): 10.0, ("random-length-test", "ppo-lag"): 1.0}
-    units, _ = _plan(jobs, known_cost=lambda task, algorithm: costs.get((task, algorithm)))
+    units, _ = _plan(jobs, known_cost=lambda item: costs.get((item.job.task,
+                                                               item.job.algorithm)))
     assert [_seeds(unit) for unit in units] == [0, 0, [0, 1]]
     assert [unit.algorithm for unit in units[:2]] == ["cpo", "ppo-lag"]  # sac's cost unknown
     # With nothing in the store, the registry's hints: CVPO (7x SAC) before SAC, SAC's
@@ -113,6 +114,40 @@ def test_units_run_longest_first_by_what_the_store_knows():
     units, _ = _plan(jobs)
     assert [_seeds(unit) for unit in units] == [0, [0, 1], 0]
     assert units[0].algorithm == "cvpo" and units[2].algorithm == "ppo-lag"
+
+
+def test_a_units_cost_is_its_members_worker_time():
+    # A batch of two at 1.0 worker s per episode each (2.0 in all) before a single job at
+    # 1.5; the members' shares add up, as a batch's wall time is their sum.
+    jobs = _jobs((0, 1)) + _jobs((0,), algorithm="ppo-lag")
+    rates = {"sac": 1.0, "ppo-lag": 1.5}
+    units, _ = _plan(jobs, known_cost=lambda item: rates[item.job.algorithm])
+    assert [_seeds(unit) for unit in units] == [[0, 1], 0]
+
+
+def test_the_store_orders_an_algorithm_it_knows_only_on_another_task(tmp_path):
+    """CVPO done on nav2d only, PPO-Lag on nav2d-hard too: the grid's CVPO batch on
+    nav2d-hard still goes first (by CVPO's nav2d rate), not after every known unit."""
+    from suite.config import config_to_dict
+    from suite.runner import task_to_dict
+    from suite.status import WorkRates
+
+    def done(store, job, wall):
+        item = resolve(job)
+        run_id = store.start_run(item.key, episodes_budget=item.task.episodes,
+                                 config=config_to_dict(item.config),
+                                 task_spec=task_to_dict(item.task), code_version="test")
+        store.finish_run(run_id, [], [], wall_seconds=wall, env_steps=0)
+
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        done(store, Job("nav2d", "cvpo", 0, episodes=10), 100.0)  # 10 s per episode
+        done(store, Job("nav2d-hard", "ppo-lag", 0, episodes=10), 1.0)  # 0.1
+        rates = WorkRates(store.runs(status="done"))
+    jobs = [Job("nav2d-hard", "ppo-lag", 1, episodes=10),
+            *(Job("nav2d-hard", "cvpo", seed, episodes=10) for seed in (1, 2))]
+    units, _ = _plan(jobs, known_cost=rates.per_episode)
+    assert isinstance(units[0], SeedBatch) and units[0].jobs[0].algorithm == "cvpo"
+    assert units[1].algorithm == "ppo-lag"
 
 
 def test_an_unpicklable_env_is_not_batched_while_checkpoints_are_on():
