@@ -360,7 +360,7 @@ class CPOConfig:
 class CPO(OnPolicyActorCritic):
     """Constrained Policy Optimization (SPEC 4.5), driven by :func:`suite.rollout.train`.
     The policy moves by the CPO step on its own parameter vector, so it has no optimiser;
-    the value networks are fitted as PPO-Lag's are."""
+    the value networks are fitted after that step (4.5h)."""
 
     Config = CPOConfig
     display_name = "CPO"
