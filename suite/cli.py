@@ -203,22 +203,11 @@ def selected_jobs(args: argparse.Namespace) -> tuple[str, list]:
     if args.protocol:
         if args.task or args.algo:
             raise SuiteError("--protocol names its own tasks and algorithms; drop --task/--algo")
-        protocols = named_protocols(args.protocol)
-        jobs = [
-            replace(
-                job,
-                overrides=overrides,
-                episodes=args.episodes or job.episodes,
-                cost_limit=job.cost_limit if cost_limit is None else cost_limit,
-            )
-            for protocol in protocols
-            for job in protocol.jobs()
-            if explicit_seeds is None or job.seed in explicit_seeds
-        ]
+        boards = protocol_boards(args)
         # Protocols share runs (main's sac is budget's fixed sac, ...): each job once.
-        jobs = list(dict.fromkeys(jobs))
+        jobs = list(dict.fromkeys(job for _, board in boards for job in board))
         title = ("every protocol" if args.protocol == ALL_PROTOCOLS
-                 else f"protocol {protocols[0].id}")
+                 else f"protocol {boards[0][0]}")
         return title, jobs
     if not (args.task and args.algo):
         if args.task or args.algo or args.selection_required:
@@ -277,6 +266,28 @@ def command_list() -> None:
           "two protocols share runs once); `suite leaderboard --protocol all` writes every board")
 
 
+def protocol_boards(args: argparse.Namespace) -> list[tuple[str, list]]:
+    """(protocol id, its jobs as the options make them) for each protocol --protocol names."""
+    from suite.jobs import check_cost_limit
+
+    overrides = parse_overrides(args.set)
+    cost_limit = None if args.cost_limit is None else check_cost_limit(args.cost_limit)
+    explicit_seeds = parse_seeds(args.seeds) if args.seeds is not None else None
+    return [
+        (protocol.id, [
+            replace(
+                job,
+                overrides=overrides,
+                episodes=args.episodes or job.episodes,
+                cost_limit=job.cost_limit if cost_limit is None else cost_limit,
+            )
+            for job in protocol.jobs()
+            if explicit_seeds is None or job.seed in explicit_seeds
+        ])
+        for protocol in named_protocols(args.protocol)
+    ]
+
+
 def named_protocols(name: str) -> list:
     """The protocol named ``name``, or every protocol for ``all``."""
     from suite.registry import PROTOCOLS
@@ -315,6 +326,8 @@ def command_run(args: argparse.Namespace) -> int:
         with ResultsStore.open(args.db) as store:
             print(render_statuses(job_statuses(resolved, store, checkpoint_dir), title,
                                   workers=args.workers or default_workers()))
+            if args.protocol == ALL_PROTOCOLS:
+                print(_board_order(args, resolved, store))
         return 0
     version = code_version()
     options = RunOptions(
@@ -340,6 +353,8 @@ def command_run(args: argparse.Namespace) -> int:
                 version=version,
                 seed_batch=args.seed_batch,
                 policy_dir=str(default_policy_dir(args.db)) if args.save_policy else None,
+                # Every board: one after another, so an interrupted grid leaves whole boards.
+                boards=protocol_boards(args) if args.protocol == ALL_PROTOCOLS else (),
             )
         except KeyboardInterrupt:
             progress.message(interrupted_message(args.db, resolved, store, options))
@@ -351,6 +366,18 @@ def command_run(args: argparse.Namespace) -> int:
         + (f" --protocol {args.protocol}" if args.protocol else "")
     )
     return 1 if summary.failed else 0
+
+
+def _board_order(args: argparse.Namespace, resolved: list, store) -> str:
+    """The line `suite run --protocol all` starts with: the order its boards finish in."""
+    from suite.planning import board_stages, describe_board_order
+    from suite.status import WorkRates
+
+    pending = [item for item in resolved
+               if (run := store.find(item.key)) is None or run.status != "done"]
+    rates = WorkRates(store.runs(status="done"))
+    _, order = board_stages(protocol_boards(args), pending, rates.per_episode)
+    return describe_board_order(order) if order else "every board is complete"
 
 
 def interrupted_message(db: str, resolved: list, store, options) -> str:

@@ -11,13 +11,14 @@ its host:pid, so `suite status` tells a running job from an interrupted one.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from suite.checkpoints import CheckpointDir
 from suite.config import config_to_dict
 from suite.executors import Executor, JobFailed
 from suite.metrics import run_metrics
-from suite.planning import describe, plan_units
+from suite.planning import board_stages, describe, describe_board_order, plan_units
 from suite.progress import RunProgress
 from suite.runner import Job, ResolvedJob, code_version, task_to_dict
 from suite.status import WorkRates
@@ -44,6 +45,7 @@ def run_jobs(
     version: str | None = None,
     seed_batch: int = 1,
     policy_dir: str | None = None,
+    boards: Sequence[tuple[str, Sequence[Job]]] = (),
 ) -> RunSummary:
     """Run what is not yet done. Resolve jobs first (:func:`suite.runner.resolve`), so
     every bad id or key fails before the store is touched. ``checkpoint_dir`` is
@@ -52,7 +54,9 @@ def run_jobs(
     (:mod:`suite.planning`); 1 runs every job alone. With ``policy_dir`` each finished
     run's final policy (``JobResult.policy``, which the executor's
     ``RunOptions.save_policy`` asks for) is saved there (:mod:`suite.policies`) before
-    the run is marked done; a run whose algorithm cannot give one is one line."""
+    the run is marked done; a run whose algorithm cannot give one is one line. ``boards``
+    (name, jobs) finish one at a time, the one with the least work left first
+    (:func:`suite.planning.board_stages`), and the order is said."""
     summary = RunSummary()
     pending: dict[Job, tuple[ResolvedJob, int]] = {}
     version = code_version() if version is None else version
@@ -94,6 +98,10 @@ def run_jobs(
             last_beat = now
             store.heartbeat({pending[job][1]: done for job, done in episodes_done.items()})
 
+    stage, order = board_stages(boards, [item for item, _ in pending.values()],
+                                rates.per_episode)
+    if len(order) > 1:
+        progress.message(describe_board_order(order))
     units, notes = plan_units(
         [item for item, _ in pending.values()],
         max_members=seed_batch,
@@ -101,6 +109,7 @@ def run_jobs(
         checkpoints=_checkpointing(executor),
         known_cost=rates.per_episode,
         saved_batch=(lambda item: checkpoints.batch_of(item.key)) if checkpoints else None,
+        stage=stage,
     ) if pending else ([], [])
     for note in notes:
         progress.message(note)

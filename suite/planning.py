@@ -18,13 +18,19 @@ cost is its members' worker time, from the store's finished runs
 other tasks scaled by the episode step caps) times its budget; where the
 store knows the algorithm nowhere, from the registry's ``relative_cost``
 hint, scaled by K^0.5 for a batch of K (measured: 5 seeds take about 2x one).
+
+A grid of several boards (`suite run --protocol all`) runs in stages, one
+board's jobs after another's, the board with the least work left first
+(:func:`board_stages`): an interrupted grid then leaves whole boards, not every
+board in part. Units are longest first within their stage, and the next
+stage's units fill the cores the end of a stage would leave idle.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 from suite.batched import env_snapshots_supported, seed_batched_class
 from suite.executors import SeedBatch, Unit, unit_jobs
@@ -52,10 +58,18 @@ def plan_units(
     checkpoints: bool,
     known_cost: CostLookup | None = None,
     saved_batch: Callable[[ResolvedJob], str | None] | None = None,
+    stage: Mapping[Job, int] | None = None,
 ) -> tuple[list[Unit], list[str]]:
     """The units to run, longest first, and notes for the user (jobs run one seed per batch, and why).
 
-    ``saved_batch`` names the checkpointed seed batch a job belongs to (or None)."""
+    ``saved_batch`` names the checkpointed seed batch a job belongs to (or None).
+    ``stage`` (from :func:`board_stages`) runs the jobs of a lower stage first; a
+    seed batch holds the jobs of one stage only, except an interrupted one, kept whole."""
+    last = max(stage.values(), default=0) + 1 if stage else 0  # jobs of no board: last
+
+    def stage_of(job: Job) -> int:
+        return stage.get(job, last) if stage else 0
+
     notes: list[str] = []
     groups: dict[tuple, list[ResolvedJob]] = {}
     singles: list[ResolvedJob] = []
@@ -67,8 +81,7 @@ def plan_units(
             batchable = False
             refused_tasks.add(job.task)
         if batchable:
-            key = batch_key(job)
-            groups.setdefault(key, []).append(item)
+            groups.setdefault((stage_of(job), batch_key(job)), []).append(item)
         else:
             singles.append(item)
     for task in sorted(refused_tasks):
@@ -104,16 +117,57 @@ def plan_units(
         batches.extend([largest[:half], largest[half:]])
 
     batches = resumed + batches
-    units: list[tuple[float, int, Unit]] = []
+    units: list[tuple[int, float, int, Unit]] = []
     for order, members in enumerate(batches):
         unit: Unit = (
             SeedBatch(tuple(item.job for item in members)) if len(members) > 1 else members[0].job
         )
-        units.append((_cost(members[0], len(members), known_cost), order, unit))
+        first = min(stage_of(item.job) for item in members)
+        units.append((first, _cost(members[0], len(members), known_cost), order, unit))
     for order, item in enumerate(singles, start=len(batches)):
-        units.append((_cost(item, 1, known_cost), order, item.job))
-    units.sort(key=lambda entry: (-entry[0], entry[1]))
-    return [unit for _, _, unit in units], notes
+        units.append((stage_of(item.job), _cost(item, 1, known_cost), order, item.job))
+    units.sort(key=lambda entry: (entry[0], -entry[1], entry[2]))
+    return [unit for *_, unit in units], notes
+
+
+def board_stages(
+    boards: Sequence[tuple[str, Sequence[Job]]],
+    pending: Sequence[ResolvedJob],
+    known_cost: CostLookup | None = None,
+) -> tuple[dict[Job, int], list[tuple[str, float | None]]]:
+    """Stages that finish the boards one at a time: each board's pending jobs (those
+    of ``pending``) in one stage, the board with the least work left first (shortest
+    first finishes the most boards soonest). A job two boards share runs in the first
+    board's stage, and the other board's work left counts it no more. Returns each
+    pending job's stage and the boards with work left, in order, each with its
+    estimated worker seconds left (None where the store knows some job's algorithm
+    nowhere: the order then goes by the registry's cost hints, :func:`_cost`)."""
+    cost = {item.job: _cost(item, 1, known_cost) for item in pending}
+    known = {item.job: known_cost is not None and known_cost(item) is not None
+             for item in pending}
+    left = {name: list(dict.fromkeys(job for job in jobs if job in cost)) for name, jobs in boards}
+    stage: dict[Job, int] = {}
+    order: list[tuple[str, float | None]] = []
+    while True:
+        unstaged = {name: [job for job in jobs if job not in stage] for name, jobs in left.items()}
+        work = {name: sum(cost[job] for job in jobs) for name, jobs in unstaged.items() if jobs}
+        if not work:
+            return stage, order
+        name = min(work, key=lambda board: (work[board], list(left).index(board)))
+        for job in unstaged[name]:
+            stage[job] = len(order)
+        del left[name]
+        order.append((name, work[name] if all(known[job] for job in unstaged[name]) else None))
+
+
+def describe_board_order(order: Sequence[tuple[str, float | None]]) -> str:
+    """One line: the boards in the order they finish, with their worker time left."""
+    from suite.progress import format_duration
+
+    return "boards in the order they finish (worker time left): " + ", ".join(
+        name if seconds is None else f"{name} {format_duration(seconds)}"
+        for name, seconds in order
+    )
 
 
 def _cost(item: ResolvedJob, members: int, known_cost: CostLookup | None) -> float:

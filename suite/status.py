@@ -114,7 +114,8 @@ def worker_seconds(row: RunRow) -> float | None:
 class WorkRates:
     """Worker seconds per training episode of the done runs, by (task, algorithm, variant)
     and (task, algorithm); on a task with none, the algorithm's (and variant's) seconds
-    per episode step cap on other tasks, times this task's cap (costs go with steps)."""
+    per episode step cap on other tasks of the same env (so of its engine), else on any
+    task, times this task's cap (costs go with steps)."""
 
     def __init__(self, done: list[RunRow]) -> None:
         self._totals: dict[tuple, list[float]] = {}
@@ -123,10 +124,12 @@ class WorkRates:
             cap = row.task_spec.get("max_episode_steps")
             if seconds is None or row.episodes_budget <= 0 or not cap:
                 continue
-            key = row.key
+            key, env = row.key, row.task_spec.get("env_id")
             for group, units in (
                 ((key.task, key.algorithm, key.variant), row.episodes_budget),
                 ((key.task, key.algorithm), row.episodes_budget),
+                ((("env", env), key.algorithm, key.variant), row.episodes_budget * cap),
+                ((("env", env), key.algorithm), row.episodes_budget * cap),
                 (("any task", key.algorithm, key.variant), row.episodes_budget * cap),
                 (("any task", key.algorithm), row.episodes_budget * cap),
             ):
@@ -147,7 +150,9 @@ class WorkRates:
         for group in ((key.task, key.algorithm, key.variant), (key.task, key.algorithm)):
             if (rate := self._rate(group)) is not None:
                 return rate * episodes_left
-        for group in (("any task", key.algorithm, key.variant), ("any task", key.algorithm)):
+        env = ("env", item.task.env_id)
+        for group in ((env, key.algorithm, key.variant), (env, key.algorithm),
+                      ("any task", key.algorithm, key.variant), ("any task", key.algorithm)):
             if (rate := self._rate(group)) is not None:
                 return rate * episodes_left * item.task.max_episode_steps
         return None

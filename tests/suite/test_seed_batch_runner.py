@@ -4,10 +4,12 @@ the execution mode in the store, and `suite run` batching by default."""
 from __future__ import annotations
 
 import dataclasses
+import io
 from typing import ClassVar
 
 import gymnasium as gym
 import pytest
+from rich.console import Console
 
 import tests.suite.test_batched_training  # noqa: F401  (registers random-length-test)
 from suite.batched import seed_batched_algorithms, train_seed_batched
@@ -16,7 +18,7 @@ from suite.cli import main
 from suite.driver import run_jobs
 from suite.errors import SuiteError
 from suite.executors import LocalExecutor, SeedBatch
-from suite.planning import plan_units
+from suite.planning import board_stages, plan_units
 from suite.progress import RunProgress
 from suite.registry import TASKS, register_task
 from suite.runner import Job, RunOptions, resolve
@@ -164,6 +166,60 @@ def test_a_checkpointed_batch_is_planned_again_whole():
     saved = {0: "b.pt", 2: "b.pt"}  # an interrupted batch of seeds 0 and 2
     units, _ = _plan(jobs, saved_batch=lambda item: saved.get(item.job.seed))
     assert sorted(map(str, (_seeds(unit) for unit in units))) == ["[0, 2]", "[1, 3]"]
+
+
+# -- boards in stages (suite run --protocol all) -----------------------------------------
+
+RATES = {"sac": 1.0, "ppo-lag": 3.0, "cpo": 2.0}  # worker seconds per episode
+
+
+def _known(item):
+    return RATES.get(item.job.algorithm)
+
+
+def test_boards_finish_least_work_first_and_a_shared_job_counts_once():
+    sac, ppo = _jobs((0, 1), episodes=10), _jobs((0,), algorithm="ppo-lag", episodes=10)
+    cpo = _jobs((0,), algorithm="cpo", episodes=10)
+    boards = [("big", sac + ppo), ("small", cpo), ("shares", sac[:1] + cpo)]
+    pending = [resolve(job) for job in sac + ppo + cpo]
+    stage, order = board_stages(boards, pending, _known)
+    # small: 20 s; shares: 10 s once small has taken cpo; big: 10 + 30 s.
+    assert order == [("small", 20.0), ("shares", 10.0), ("big", 40.0)]
+    assert [stage[job] for job in cpo + sac + ppo] == [0, 1, 2, 2]
+    # A board whose jobs are all done (not pending) has no stage; an unknown rate, no time.
+    stage, order = board_stages([("done", sac), ("other", ppo)], [resolve(ppo[0])], _known)
+    assert order == [("other", 30.0)] and stage == {ppo[0]: 0}
+    assert board_stages([("b", ppo)], [resolve(ppo[0])])[1] == [("b", None)]
+
+
+def test_a_lower_stage_runs_first_and_a_batch_keeps_to_its_stage():
+    jobs = _jobs(range(4), episodes=10) + _jobs((0,), algorithm="ppo-lag", episodes=10)
+    stage = {jobs[0]: 1, jobs[1]: 1, jobs[2]: 0, jobs[3]: 0, jobs[4]: 1}
+    units, _ = _plan(jobs, known_cost=_known, stage=stage)
+    # Stage 0's batch first though PPO-Lag's job is longer; stage 1's longest first.
+    assert [_seeds(unit) for unit in units] == [[2, 3], 0, [0, 1]]
+    assert units[1].algorithm == "ppo-lag"
+    # Without stages: one batch of four, longest first.
+    units, _ = _plan(jobs, known_cost=_known)
+    assert [_seeds(unit) for unit in units] == [[0, 1, 2, 3], 0]
+
+
+def test_the_driver_runs_board_by_board_and_says_the_order(tmp_path):
+    first = [Job("nav2d", "random", seed, episodes=2) for seed in (0, 1)]
+    second = [Job("nav2d", "random", seed, episodes=3) for seed in (2, 3)]
+    console = Console(file=io.StringIO(), width=200)
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        with RunProgress(console=Console(file=io.StringIO())) as progress:
+            done = run_jobs([resolve(first[0])], store, LocalExecutor(1), progress)
+        assert len(done.finished) == 1  # the store now knows random's rate
+        with RunProgress(console=console) as progress:
+            summary = run_jobs([resolve(job) for job in second + first], store,
+                               LocalExecutor(1), progress,
+                               boards=[("long", second), ("short", first)])
+    assert summary.finished == [first[1], *second]  # the short board's job first
+    said = console.file.getvalue()
+    assert "boards in the order they finish (worker time left): short 0:" in said
+    assert ", long 0:" in said
 
 
 # -- checkpoints of a batch ------------------------------------------------------------

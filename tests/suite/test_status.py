@@ -75,6 +75,19 @@ def test_the_worker_time_left_goes_by_the_done_runs_rates(tmp_path):
     )
 
 
+def test_another_task_of_the_same_env_goes_before_other_engines(tmp_path):
+    """MuJoCo's steps cost what they cost: point-goal1-full's estimate comes from
+    point-goal1's runs (the same env, per step cap), not from nav2d's."""
+    nav2d = resolve(Job("nav2d", "random", 0, episodes=4))  # 1 s per episode of 300 steps
+    study = resolve(Job("point-goal1", "random", 0, episodes=3))  # 6 s per 300 steps
+    standard = resolve(Job("point-goal1-full", "random", 0, episodes=2))  # 1000 steps
+    with ResultsStore.open(tmp_path / "r.db") as store:
+        store.finish_run(_start(store, nav2d), [], [], wall_seconds=4.0, env_steps=0)
+        store.finish_run(_start(store, study), [], [], wall_seconds=18.0, env_steps=0)
+        (status,) = job_statuses([standard], store)
+    assert status.estimate_seconds == pytest.approx(2 * 6.0 * 1000 / 300)
+
+
 def test_a_run_whose_driver_process_is_gone_is_interrupted(tmp_path):
     (item,) = [resolve(Job("nav2d", "random", 0, episodes=4))]
     with ResultsStore.open(tmp_path / "r.db") as store:

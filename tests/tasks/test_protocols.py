@@ -5,6 +5,7 @@ import pytest
 
 from suite.cli import main
 from suite.registry import PROTOCOLS
+from suite.store import ResultsStore
 from suite.runner import Job, resolve
 from tasks.protocols import Entry, ProtocolSpec
 
@@ -135,3 +136,18 @@ def test_dry_run_lists_the_grid_and_what_is_done(tmp_path, capsys):
     capsys.readouterr()
     assert main(["run", "--protocol", "hard", "--dry-run", "--db", db]) == 0
     assert "21 job(s): 21 missing" in capsys.readouterr().out
+
+
+def test_dry_run_of_every_protocol_says_the_order_its_boards_finish_in(tmp_path, capsys):
+    """`--protocol all` runs board by board, the least work first: with nothing stored,
+    by the registry's cost hints, so planners (nothing learned: 0.05-0.2 x SAC) before
+    everything and budget (the largest) last."""
+    db = tmp_path / "r.db"
+    ResultsStore.open(db).close()
+    assert main(["run", "--protocol", "all", "--dry-run", "--db", str(db)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    prefix = "boards in the order they finish (worker time left): "
+    assert last.startswith(prefix)
+    boards = last[len(prefix):].split(", ")
+    assert boards[0] == "planners" and boards[-1] == "budget"
+    assert set(boards) <= {protocol.id for protocol in PROTOCOLS}
