@@ -81,7 +81,7 @@ def plan_units(
             batchable = False
             refused_tasks.add(job.task)
         if batchable:
-            groups.setdefault((stage_of(job), batch_key(job)), []).append(item)
+            groups.setdefault(batch_key(job), []).append(item)
         else:
             singles.append(item)
     for task in sorted(refused_tasks):
@@ -101,12 +101,14 @@ def plan_units(
                 by_batch.setdefault(name, []).append(item)
         resumed.extend(by_batch.values())
         taken = {id(item) for group in by_batch.values() for item in group}
-        members = [item for item in members if id(item) not in taken]
-        if not members:
-            continue
-        chunks = math.ceil(len(members) / max_members)
-        size = math.ceil(len(members) / chunks)
-        batches.extend(members[start : start + size] for start in range(0, len(members), size))
+        by_stage: dict[int, list[ResolvedJob]] = {}
+        for item in members:
+            if id(item) not in taken:
+                by_stage.setdefault(stage_of(item.job), []).append(item)
+        for members in by_stage.values():
+            chunks = math.ceil(len(members) / max_members)
+            size = math.ceil(len(members) / chunks)
+            batches.extend(members[start : start + size] for start in range(0, len(members), size))
     # Fewer units than workers: split the largest batches so no core idles.
     while len(batches) + len(resumed) + len(singles) < workers:
         largest = max(batches, key=len, default=None)

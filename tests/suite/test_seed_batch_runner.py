@@ -202,6 +202,13 @@ def test_a_lower_stage_runs_first_and_a_batch_keeps_to_its_stage():
     # Without stages: one batch of four, longest first.
     units, _ = _plan(jobs, known_cost=_known)
     assert [_seeds(unit) for unit in units] == [[0, 1, 2, 3], 0]
+    # An interrupted batch across two stages stays whole, to resume, in its first stage.
+    saved = {1: "b.pt", 2: "b.pt"}
+    units, _ = _plan(jobs, known_cost=_known, stage=stage,
+                     saved_batch=lambda item: saved.get(item.job.seed)
+                     if item.job.algorithm == "sac" else None)
+    assert [_seeds(unit) for unit in units] == [[1, 2], 3, 0, 0]
+    assert [unit.algorithm for unit in units[1:]] == ["sac", "ppo-lag", "sac"]
 
 
 def test_the_driver_runs_board_by_board_and_says_the_order(tmp_path):

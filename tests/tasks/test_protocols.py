@@ -5,8 +5,8 @@ import pytest
 
 from suite.cli import main
 from suite.registry import PROTOCOLS
-from suite.store import ResultsStore
 from suite.runner import Job, resolve
+from suite.store import ResultsStore
 from tasks.protocols import Entry, ProtocolSpec
 
 MAIN_ALGORITHMS = ["ds-ahp-sac", "sac", "sac-lag", "sac-lag-single", "ppo-lag", "cpo", "cvpo"]
