@@ -26,11 +26,16 @@ run: $(STAMP)
 	$(BIN)/suite run --task nav2d --algo sac,ds-ahp-sac --seeds 0-1 --episodes 100 --db $(DB)
 	$(BIN)/suite leaderboard --db $(DB) --out $(OUT)
 
+# The tests run on every core (pytest-xdist; TEST_WORKERS=0 runs them in this process):
+# on 2 cores the default suite took 8 minutes here, where one at a time it is 14 of CPU time.
+TEST_WORKERS ?= auto
+PYTEST := $(BIN)/python -m pytest -q -n $(TEST_WORKERS)
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -m ''
+	$(PYTEST) -m ''
 
 # The tests that compare two float paths, on the kernels of another CPU (ATen's default
 # ones, the pins of suite/numerics.py off): a tolerance that holds on one CPU only fails
@@ -38,7 +43,7 @@ test-all: $(STAMP)
 FLOAT_PATH_TESTS := tests/algos tests/envs/test_nav2d.py tests/envs/test_geometry.py \
 	tests/suite/test_batched_training.py tests/golden
 test-other-kernels: $(STAMP)
-	SUITE_NUMERICS=native ATEN_CPU_CAPABILITY=default $(BIN)/python -m pytest -q $(FLOAT_PATH_TESTS)
+	SUITE_NUMERICS=native ATEN_CPU_CAPABILITY=default $(PYTEST) $(FLOAT_PATH_TESTS)
 
 # Env, update and training throughput in one run, as ratios to a baseline measured in it
 # (a few minutes); writes leaderboard/bench/bench.csv and bench.md. The code is suite/bench/,
