@@ -102,6 +102,8 @@ def run_jobs(
                                 rates.per_episode)
     if len(order) > 1:
         progress.message(describe_board_order(order))
+    # Each board's runs still to finish, to say when one is complete.
+    waiting = {name: {job for job in jobs if job in stage} for name, jobs in boards}
     units, notes = plan_units(
         [item for item, _ in pending.values()],
         max_members=seed_batch,
@@ -151,6 +153,11 @@ def run_jobs(
             f"({result.env_steps:,} steps in {result.wall_seconds:.0f} s)"
         )
         progress.finish(job)
+        for name, jobs in waiting.items():
+            if job in jobs:
+                jobs.discard(job)
+                if not jobs:
+                    progress.message(f"[green]board complete[/green] {name}: every run done")
     return summary
 
 

@@ -227,6 +227,7 @@ def test_the_driver_runs_board_by_board_and_says_the_order(tmp_path):
     said = console.file.getvalue()
     assert "boards in the order they finish (worker time left): short 0:" in said
     assert ", long 0:" in said
+    assert said.index("board complete short") < said.index("board complete long")
 
 
 # -- checkpoints of a batch ------------------------------------------------------------
