@@ -432,8 +432,11 @@ def command_status(args: argparse.Namespace) -> int:
     with ResultsStore.open(args.db) as store:
         if jobs:
             _check_algorithms_known(jobs, store)
-            print(render_statuses(job_statuses([resolve(job) for job in jobs], store,
-                                               checkpoint_dir), title, workers=workers))
+            resolved = [resolve(job) for job in jobs]
+            print(render_statuses(job_statuses(resolved, store, checkpoint_dir), title,
+                                  workers=workers))
+            if args.protocol == ALL_PROTOCOLS:
+                print(_board_order(args, resolved, store))
             return 0
         # Nothing named: every protocol that has runs here, in one line each.
         shown = False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import typing
@@ -28,7 +29,7 @@ def build_config(config_class: type[C], overrides: Mapping[str, Any] | None = No
             f"unknown config key(s) {', '.join(unknown)} for {config_class.__name__}; "
             f"valid keys: {', '.join(sorted(fields))}"
         )
-    hints = typing.get_type_hints(config_class)
+    hints = _type_hints(config_class)
     converted = {
         key: _coerce(value, hints.get(key), key, config_class) for key, value in overrides.items()
     }
@@ -36,6 +37,13 @@ def build_config(config_class: type[C], overrides: Mapping[str, Any] | None = No
         return config_class(**converted)
     except (TypeError, ValueError) as error:
         raise ConfigError(f"invalid {config_class.__name__}: {error}") from error
+
+
+@functools.cache
+def _type_hints(config_class: type) -> dict[str, Any]:
+    """The fields' types, evaluated once per class (`suite status` of every protocol
+    builds some 750 configs)."""
+    return typing.get_type_hints(config_class)
 
 
 def _coerce(value: Any, hint: Any, key: str, config_class: type) -> Any:

@@ -151,3 +151,5 @@ def test_dry_run_of_every_protocol_says_the_order_its_boards_finish_in(tmp_path,
     boards = last[len(prefix):].split(", ")
     assert boards[0] == "planners" and boards[-1] == "budget"
     assert set(boards) <= {protocol.id for protocol in PROTOCOLS}
+    assert main(["status", "--protocol", "all", "--db", str(db)]) == 0  # the same line
+    assert capsys.readouterr().out.strip().splitlines()[-1] == last
