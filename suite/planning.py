@@ -144,6 +144,8 @@ def board_stages(
     pending job's stage and the boards with work left, in order, each with its
     estimated worker seconds left (None where the store knows some job's algorithm
     nowhere: the order then goes by the registry's cost hints, :func:`_cost`)."""
+    if not boards:
+        return {}, []
     cost = {item.job: _cost(item, 1, known_cost) for item in pending}
     known = {item.job: known_cost is not None and known_cost(item) is not None
              for item in pending}
