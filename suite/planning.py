@@ -105,10 +105,10 @@ def plan_units(
         for item in members:
             if id(item) not in taken:
                 by_stage.setdefault(stage_of(item.job), []).append(item)
-        for members in by_stage.values():
-            chunks = math.ceil(len(members) / max_members)
-            size = math.ceil(len(members) / chunks)
-            batches.extend(members[start : start + size] for start in range(0, len(members), size))
+        for staged in by_stage.values():
+            chunks = math.ceil(len(staged) / max_members)
+            size = math.ceil(len(staged) / chunks)
+            batches.extend(staged[start : start + size] for start in range(0, len(staged), size))
     # Fewer units than workers: split the largest batches so no core idles.
     while len(batches) + len(resumed) + len(singles) < workers:
         largest = max(batches, key=len, default=None)
