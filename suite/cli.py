@@ -307,7 +307,7 @@ def command_run(args: argparse.Namespace) -> int:
     from suite.policies import default_policy_dir
     from suite.progress import RunProgress, format_duration
     from suite.runner import RunOptions, code_version, resolve
-    from suite.status import job_statuses, render_statuses
+    from suite.status import WorkRates, job_statuses, render_statuses
     from suite.store import ResultsStore
 
     title, jobs = selected_jobs(args)
@@ -317,6 +317,9 @@ def command_run(args: argparse.Namespace) -> int:
     if args.seed_batch < 1:
         raise SuiteError(f"--seed-batch must be at least 1 (1: no batching), got {args.seed_batch}")
     checkpoint_dir = str(args.checkpoint_dir or default_checkpoint_dir(args.db))
+    # Every protocol: its boards finish one after another, so an interrupted grid leaves
+    # whole boards.
+    boards = protocol_boards(args) if args.protocol == ALL_PROTOCOLS else []
     if args.dry_run:
         if not Path(args.db).exists():
             print(f"{title}: {len(resolved)} job(s), none done yet ({args.db} does not exist)")
@@ -324,10 +327,11 @@ def command_run(args: argparse.Namespace) -> int:
                 print(f"  missing     {item.job.label}")
             return 0
         with ResultsStore.open(args.db) as store:
-            print(render_statuses(job_statuses(resolved, store, checkpoint_dir), title,
-                                  workers=args.workers or default_workers()))
-            if args.protocol == ALL_PROTOCOLS:
-                print(_board_order(args, resolved, store))
+            rates = WorkRates(store.runs(status="done"))
+            statuses = job_statuses(resolved, store, checkpoint_dir, rates=rates)
+            print(render_statuses(statuses, title, workers=args.workers or default_workers()))
+            if boards:
+                print(_board_order(boards, resolved, statuses, rates))
         return 0
     version = code_version()
     options = RunOptions(
@@ -353,8 +357,7 @@ def command_run(args: argparse.Namespace) -> int:
                 version=version,
                 seed_batch=args.seed_batch,
                 policy_dir=str(default_policy_dir(args.db)) if args.save_policy else None,
-                # Every board: one after another, so an interrupted grid leaves whole boards.
-                boards=protocol_boards(args) if args.protocol == ALL_PROTOCOLS else (),
+                boards=boards,
             )
         except KeyboardInterrupt:
             progress.message(interrupted_message(args.db, resolved, store, options))
@@ -368,15 +371,13 @@ def command_run(args: argparse.Namespace) -> int:
     return 1 if summary.failed else 0
 
 
-def _board_order(args: argparse.Namespace, resolved: list, store) -> str:
-    """The line `suite run --protocol all` starts with: the order its boards finish in."""
+def _board_order(boards: list, resolved: list, statuses: list, rates) -> str:
+    """The line `suite run --protocol all` starts with: the order its boards finish in
+    (``statuses``: job_statuses of ``resolved``, read with ``rates``)."""
     from suite.planning import board_stages, describe_board_order
-    from suite.status import WorkRates
 
-    pending = [item for item in resolved
-               if (run := store.find(item.key)) is None or run.status != "done"]
-    rates = WorkRates(store.runs(status="done"))
-    _, order = board_stages(protocol_boards(args), pending, rates.per_episode)
+    pending = [item for item, status in zip(resolved, statuses) if status.state != "done"]
+    _, order = board_stages(boards, pending, rates.per_episode)
     return describe_board_order(order) if order else "every board is complete"
 
 
@@ -433,10 +434,11 @@ def command_status(args: argparse.Namespace) -> int:
         if jobs:
             _check_algorithms_known(jobs, store)
             resolved = [resolve(job) for job in jobs]
-            print(render_statuses(job_statuses(resolved, store, checkpoint_dir), title,
-                                  workers=workers))
+            rates = WorkRates(store.runs(status="done"))
+            statuses = job_statuses(resolved, store, checkpoint_dir, rates=rates)
+            print(render_statuses(statuses, title, workers=workers))
             if args.protocol == ALL_PROTOCOLS:
-                print(_board_order(args, resolved, store))
+                print(_board_order(protocol_boards(args), resolved, statuses, rates))
             return 0
         # Nothing named: every protocol that has runs here, in one line each.
         shown = False
