@@ -37,9 +37,10 @@ ROOT = Path(__file__).resolve().parents[2]
 COMMITTED = ROOT / "leaderboard" / "results"
 # The committed boards that carry their records, as folders under leaderboard/results ("."
 # for the all-runs board at the top). Add a board here when its records are committed: the
-# test below then rebuilds it from them and compares every file. A big board can be
-# pytest.param("budget", marks=pytest.mark.slow).
-BOARDS_WITH_RECORDS: tuple = ("planners", "main", "lambda")
+# test below then rebuilds it from them and compares every file. `budget` (560 runs, about
+# 2 minutes to rebuild) is marked slow, out of the default run.
+BOARDS_WITH_RECORDS: tuple = ("planners", "main", "lambda",
+                               pytest.param("budget", marks=pytest.mark.slow))
 
 # What the algorithms report beside what the board reads: not kept in the records.
 UNREAD_DIAGNOSTICS = {"q_mean": 1.5, "entropy": -0.25}
