@@ -39,7 +39,7 @@ COMMITTED = ROOT / "leaderboard" / "results"
 # for the all-runs board at the top). Add a board here when its records are committed: the
 # test below then rebuilds it from them and compares every file. `budget` (560 runs, about
 # 2 minutes to rebuild) is marked slow, out of the default run.
-BOARDS_WITH_RECORDS: tuple = ("planners", "main", "lambda", "hard", "point-goal",
+BOARDS_WITH_RECORDS: tuple = ("planners", "main", "lambda", "hard", "point-goal", "matrix",
                                pytest.param("budget", marks=pytest.mark.slow))
 
 # What the algorithms report beside what the board reads: not kept in the records.
