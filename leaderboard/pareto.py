@@ -99,11 +99,18 @@ def _plot_method(axis, rows, metric, label, color, fixed, reference) -> None:
         ]
         xs, ys = np.array(pairs, dtype=float).T
         axis.scatter(xs, ys, s=12, color=color, alpha=SEED_ALPHA, marker=marker, linewidths=0)
-        means_x.append(np.nanmean(xs))
-        means_y.append(np.nanmean(ys))
+        means_x.append(_finite_mean(xs))
+        means_y.append(_finite_mean(ys))
     axis.plot(
         means_x, means_y, color=color, marker=marker, markersize=8 if reference else 6,
         linewidth=0 if fixed else (2.2 if reference else 1.2),
         markerfacecolor="none" if fixed else color, markeredgewidth=1.5,
         label=label + (" (ref)" if reference else ""), zorder=3,
     )
+
+
+def _finite_mean(values: np.ndarray) -> float:
+    """The mean of the finite values; NaN, without numpy's empty-slice warning, where a
+    row's runs have none (a metric they did not record): the point is not drawn."""
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
