@@ -40,7 +40,7 @@ COMMITTED = ROOT / "leaderboard" / "results"
 # test below then rebuilds it from them and compares every file. `budget` (560 runs, about
 # 2 minutes to rebuild) is marked slow, out of the default run.
 BOARDS_WITH_RECORDS: tuple = ("planners", "main", "lambda", "hard", "point-goal", "matrix",
-                               "ablation", "bullet-dynamic", "bullet",
+                               "ablation", "bullet-dynamic", "bullet", "point-goal-standard",
                                pytest.param("budget", marks=pytest.mark.slow))
 
 # What the algorithms report beside what the board reads: not kept in the records.
