@@ -406,7 +406,10 @@ def cross_engine_figure(view: CrossEngineView, path: Path) -> Path:
     :func:`figure_methods` its IQM per task with the 95% CI as error bars, the methods side
     by side around each task."""
     plt = pyplot()
-    figure, axes = plt.subplots(1, len(FIGURE_METRICS), figsize=(12, 4.6))
+    # A panel's width follows its task columns, so that their labels have room.
+    widths = [max(1, len(view.metric_tasks(metric))) for metric in FIGURE_METRICS]
+    figure, axes = plt.subplots(1, len(FIGURE_METRICS), figsize=(1.5 * sum(widths), 5.0),
+                                gridspec_kw={"width_ratios": widths})
     methods = figure_methods(view)
     spread = min(0.6, 0.12 * len(methods))
     for axis, metric in zip(axes, FIGURE_METRICS):
@@ -430,7 +433,8 @@ def cross_engine_figure(view: CrossEngineView, path: Path) -> Path:
                           yerr=np.nan_to_num(errors), color=f"C{index % 10}",
                           marker="osD^v<>"[index // 10 % 7],
                           markersize=4, linewidth=1.0, capsize=3, label=method)
-        axis.set_xticks(np.arange(len(columns)), [_column(task, "\n") for task in columns])
+        axis.set_xticks(np.arange(len(columns)), [_column(task, "\n") for task in columns],
+                        rotation=20, ha="right", rotation_mode="anchor")
         axis.set_xlim(-0.6, len(columns) - 0.4)
         axis.grid(axis="y", alpha=0.3)
         if metric == "sr":
