@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+import pytest
+
 from suite.cli import main, selected_jobs
 from suite.jobs import Job
 from suite.registry import PROTOCOLS
@@ -63,6 +65,9 @@ def _board_files(folder):
     return {path.name: path.read_bytes() for path in folder.iterdir() if path.is_file()}
 
 
+# Its one-run stores leave some board rows without a cost: a board drawn from them must
+# not warn (the Pareto figure's mean of no values once did).
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_the_all_runs_board_keeps_no_copy_of_the_protocol_boards_records(tmp_path, capsys):
     """Every run is a protocol's (two of matrix, one of main): the all-runs board names the
     protocol boards' records instead of copying them, and they rebuild it exactly."""
