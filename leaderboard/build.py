@@ -34,7 +34,13 @@ from leaderboard.html import html_page
 from leaderboard.pareto import pareto_figures
 from leaderboard.plots import task_figures
 from leaderboard.protocol import format_seeds, select_protocol_runs
-from leaderboard.records import RECORDS_FILE, BoardSelection, open_records, write_records
+from leaderboard.records import (
+    RECORDS_FILE,
+    BoardSelection,
+    board_runs,
+    open_records,
+    write_records,
+)
 from leaderboard.render import csv_table, markdown_tables, runs_csv, task_sections
 from suite.errors import SuiteError
 from suite.registry import PROTOCOLS
@@ -106,7 +112,7 @@ def build_leaderboard(
         ALL_RUNS, tasks=None if tasks is None else tuple(tasks), cost_limit=cost_limit,
         reference=reference,
     )
-    keys = {score.run.key for row in rows for score in row.runs}
+    keys = {score.run.key for score in board_runs(rows)}
     own_records = records_elsewhere is None or not keys <= records_elsewhere.keys
     if not own_records:
         command = " ".join(

@@ -407,13 +407,14 @@ def cross_engine_figure(view: CrossEngineView, path: Path) -> Path:
     by side around each task."""
     plt = pyplot()
     # A panel's width follows its task columns, so that their labels have room.
-    widths = [max(1, len(view.metric_tasks(metric))) for metric in FIGURE_METRICS]
+    task_columns = {metric: view.metric_tasks(metric) for metric in FIGURE_METRICS}
+    widths = [max(1, len(columns)) for columns in task_columns.values()]
     figure, axes = plt.subplots(1, len(FIGURE_METRICS), figsize=(1.5 * sum(widths), 5.0),
                                 gridspec_kw={"width_ratios": widths})
     methods = figure_methods(view)
     spread = min(0.6, 0.12 * len(methods))
     for axis, metric in zip(axes, FIGURE_METRICS):
-        columns = view.metric_tasks(metric)
+        columns = task_columns[metric]
         axis.set_title(METRIC_TITLES[metric] + (" (success rate)" if metric == "sr" else ""))
         if not columns:
             axis.text(0.5, 0.5, "no task with a success condition", ha="center",

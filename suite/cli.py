@@ -521,7 +521,7 @@ def _every_board(args: argparse.Namespace, paths: list[str]) -> int:
     from leaderboard.build import RecordsElsewhere, build_leaderboard, build_protocol_leaderboard
     from leaderboard.cross_engine import build_cross_engine_board
     from leaderboard.protocol import select_protocol_runs
-    from leaderboard.records import RECORDS_FILE, open_store
+    from leaderboard.records import RECORDS_FILE, board_runs, open_store
     from suite.registry import PROTOCOLS
 
     given = [flag for flag, value in (("--task", args.task), ("--cost-limit", args.cost_limit))
@@ -539,7 +539,7 @@ def _every_board(args: argparse.Namespace, paths: list[str]) -> int:
                 continue
             files = build_protocol_leaderboard(stores, protocol, root / protocol.id)
             written.append(root / protocol.id / RECORDS_FILE)
-            keys |= {score.run.key for row in selection.rows for score in row.runs}
+            keys |= {score.run.key for score in board_runs(selection.rows)}
             print(f"protocol {protocol.id}: {selection.finished} of {selection.total} runs; "
                   f"wrote {files.html}")
         # The all-runs board keeps no copy of the records where the protocols' hold its runs.
