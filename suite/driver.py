@@ -66,6 +66,8 @@ def run_jobs(
         existing = store.find(item.key)
         if existing is not None and existing.status == "done":
             summary.skipped.append(item.job)
+            if checkpoints is not None:  # one a kill left between storing and removing it
+                checkpoints.discard(item.key)
             continue
         run_id = store.start_run(
             item.key,

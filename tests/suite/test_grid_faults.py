@@ -194,3 +194,19 @@ def _running(db) -> bool:
             return bool(connection.execute("SELECT 1 FROM runs WHERE status='running'").fetchall())
     except sqlite3.Error:
         return False
+
+
+def test_a_done_runs_leftover_checkpoint_is_removed_when_the_grid_runs_again(tmp_path):
+    """A kill between storing a run and removing its checkpoint leaves the file; the next
+    `suite run` skips the done run and removes it."""
+    from suite.checkpoints import CheckpointDir, default_checkpoint_dir
+
+    db = tmp_path / "grid.db"
+    assert main([*GRID, "--db", str(db)]) == 0
+    with ResultsStore.open(db) as store:
+        key = store.runs(status="done")[0].key
+    leftover = CheckpointDir(default_checkpoint_dir(db)).path(key)
+    leftover.parent.mkdir(parents=True, exist_ok=True)
+    leftover.write_bytes(b"left by a kill")
+    assert main([*GRID, "--db", str(db)]) == 0
+    assert not leftover.exists()
